@@ -1,0 +1,31 @@
+"""The kill-box arena: a pymunk gymnasium env configured by ``arenas/*.yaml``, and its percepts."""
+
+from opfor.arena.config import ArenaConfig, load_arena
+from opfor.arena.killbox import ACTIONS, EVENT_NAMES, EpisodeStats, KillBoxEnv, episode_seed
+from opfor.arena.percepts import PERCEPT_NAMES, PERCEPTS, PerceptReader
+
+ENV_ID = "opfor/KillBox-v0"
+
+
+def register_envs() -> None:
+    """Register ``opfor/KillBox-v0`` with gymnasium (idempotent; also the gymnasium plugin hook)."""
+    import gymnasium
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(ENV_ID, entry_point="opfor.arena.killbox:KillBoxEnv")
+
+
+__all__ = [
+    "ACTIONS",
+    "ENV_ID",
+    "EVENT_NAMES",
+    "PERCEPTS",
+    "PERCEPT_NAMES",
+    "ArenaConfig",
+    "EpisodeStats",
+    "KillBoxEnv",
+    "PerceptReader",
+    "episode_seed",
+    "load_arena",
+    "register_envs",
+]

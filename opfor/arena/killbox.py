@@ -1,0 +1,317 @@
+"""The kill-box: a gymnasium env of one agent among stationary enemy and friendly soldiers."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import pymunk
+from gymnasium import spaces
+
+from opfor.arena.config import ArenaConfig, load_arena
+from opfor.arena.percepts import PerceptReader
+from opfor.arena.raycast import box_walls, first_hit, ray_offsets, sense
+
+ACTIONS: tuple[str, ...] = ("noop", "forward", "backward", "turn_left", "turn_right", "fire", "reload")
+NOOP, FORWARD, BACKWARD, TURN_LEFT, TURN_RIGHT, FIRE, RELOAD = range(len(ACTIONS))
+
+# Bits of KillBoxEnv.last_events: what happened during the last decision.
+EVENT_KILL, EVENT_FRIENDLY_KILL, EVENT_MISS, EVENT_DRY_FIRE, EVENT_RELOAD, EVENT_BAD_RELOAD, EVENT_WALL_HIT = (
+    1 << i for i in range(7)
+)
+EVENT_NAMES = {
+    EVENT_KILL: "kill",
+    EVENT_FRIENDLY_KILL: "friendly kill",
+    EVENT_MISS: "miss",
+    EVENT_DRY_FIRE: "dry fire",
+    EVENT_RELOAD: "reload",
+    EVENT_BAD_RELOAD: "reload with no shots fired",
+    EVENT_WALL_HIT: "wall hit",
+}
+
+_AGENT, _WALL, _SOLDIER = 1, 2, 3
+
+
+@dataclass
+class EpisodeStats:
+    """What happened in one episode; ``info["episode_stats"]`` holds it as a dict at the end."""
+
+    steps: int = 0
+    episode_return: float = 0.0
+    kills: int = 0
+    friendly_kills: int = 0
+    misses: int = 0
+    dry_fires: int = 0
+    wall_hits: int = 0
+    reloads: int = 0
+
+
+def episode_seed(seed: int, episode: int) -> int:
+    """The seed of episode ``episode`` of a run seeded ``seed``: the same in every opfor command."""
+    return int(np.random.SeedSequence([seed, episode]).generate_state(1)[0])
+
+
+class KillBoxEnv(gym.Env):
+    """
+    ## Description
+    The kill-box of *A Comparison of Behavior Cloning Methods in Developing Interactive
+    Opposing-Force Agents*: a square arena closed by four walls holds stationary soldiers, half
+    enemy and half friendly. The agent, spawned at the centre with a random heading, must shoot
+    the enemies and spare the friends. Physics (the agent's motion and its contacts with walls and
+    soldiers) is pymunk; rays and shots are exact ray/circle and ray/segment intersections.
+    Every number is a field of :class:`~opfor.arena.config.ArenaConfig` (``arenas/killbox.yaml``).
+
+    ## Action Space
+    ``Discrete(7)``:
+
+    | index | action     | effect during one decision (``process_interval`` physics substeps) |
+    |-------|------------|---------------------------------------------------------------------|
+    | 0     | noop       | stand still                                                          |
+    | 1     | forward    | move along the heading at ``agent.forward_speed``                    |
+    | 2     | backward   | move against the heading at ``agent.backward_speed``                 |
+    | 3     | turn_left  | turn counter-clockwise at ``agent.turn_rate``                        |
+    | 4     | turn_right | turn clockwise at ``agent.turn_rate``                                |
+    | 5     | fire       | hitscan along the heading: the first soldier on the line is killed   |
+    | 6     | reload     | refill the magazine                                                  |
+
+    ## Observation Space
+    ``Box(0, 1, (5 * rays + 2,), float32)``; with the default 11 rays, 57 values. Rays are spread
+    evenly over ``sensor.fov`` degrees, ray 0 leftmost (counter-clockwise of the heading), ray
+    ``rays // 2`` on the heading (the line of fire), ray ``rays - 1`` rightmost. For ray ``i``:
+
+    | index     | value                                                               |
+    |-----------|---------------------------------------------------------------------|
+    | 5*i + 0   | distance to the first hit / ``sensor.range`` (1.0 when nothing hit) |
+    | 5*i + 1   | 1 if the ray hits nothing within range                              |
+    | 5*i + 2   | 1 if the first hit is an enemy                                      |
+    | 5*i + 3   | 1 if the first hit is a friendly soldier                            |
+    | 5*i + 4   | 1 if the first hit is a wall                                        |
+
+    then ``5*rays + 0``: rounds in the magazine / ``weapon.magazine``; ``5*rays + 1``: 1 if a shot
+    was fired since the last reload. Named percepts over this vector: :mod:`opfor.arena.percepts`.
+
+    ## Rewards
+    The paper's Table 1 (``rewards.*``): shooting an enemy +1, shooting an ally -4, firing and
+    hitting nothing -2 (a dry fire with an empty magazine included), reloading with shots fired
+    +1, reloading with no shots fired -2, walking into a boundary wall -10, once per contact
+    (a contact that lasts many substeps or decisions is one hit; touching again is another).
+
+    ## Starting State
+    The agent at the centre with a heading uniform in [-pi, pi) and a full magazine. Soldiers are
+    placed uniformly at random, at least ``soldiers.min_spacing`` apart, ``soldiers.wall_margin``
+    from the walls and ``soldiers.spawn_clearance`` from the spawn; the first
+    ``round(count * enemy_fraction)`` placed are enemies. All randomness comes from the env's
+    seeded generator: the same seed gives the same trajectory, bit for bit.
+
+    ## Episode Termination
+    Terminated when every enemy is dead; truncated after ``episode_steps`` decisions. At either,
+    ``info["episode_stats"]`` holds the episode's return, kills, friendly kills, misses, dry
+    fires, wall hits and reloads.
+
+    ## Arguments
+    ``gymnasium.make("opfor/KillBox-v0", arena="arenas/killbox.yaml")`` or
+    ``KillBoxEnv(config=ArenaConfig(...))``; with neither, the default kill-box.
+
+    ## Version History
+    - v0: first version.
+    """
+
+    metadata = {"render_modes": []}
+
+    def __init__(self, config: ArenaConfig | None = None, arena: str | Path | None = None):
+        if config is not None and arena is not None:
+            raise ValueError("give either config or arena, not both")
+        self.config = load_arena(arena) if arena is not None else (config or ArenaConfig())
+        c = self.config
+        self.n_rays = c.sensor.rays
+        self.observation_space = spaces.Box(0.0, 1.0, (5 * self.n_rays + 2,), np.float32)
+        self.action_space = spaces.Discrete(len(ACTIONS))
+        self.percept_reader = PerceptReader(c)
+        self._offsets = ray_offsets(self.n_rays, c.sensor.fov)
+        self._walls = box_walls(c.size)
+        self._n_enemies = round(c.soldiers.count * c.soldiers.enemy_fraction)
+        # side[j]: 0 enemy, 1 friendly -- the offset of its class bit in a ray's one-hot.
+        self.soldier_side = np.array(
+            [0] * self._n_enemies + [1] * (c.soldiers.count - self._n_enemies), dtype=np.int64
+        )
+        self.soldier_x = np.zeros(c.soldiers.count)
+        self.soldier_y = np.zeros(c.soldiers.count)
+        self.alive = np.zeros(c.soldiers.count, dtype=np.bool_)
+        self._obs = np.zeros(self.observation_space.shape, np.float32)
+        self.space: pymunk.Space | None = None
+        self.stats = EpisodeStats()
+        self.last_events = 0
+        self.last_shot: tuple[float, float, float, float] | None = None
+
+    # -- geometry ----------------------------------------------------------------------------
+    def _place_soldiers(self) -> None:
+        s = self.config.soldiers
+        lo, hi = s.wall_margin, self.config.size - s.wall_margin
+        centre = self.config.size / 2
+        placed: list[tuple[float, float]] = []
+        xs = np.empty(0)
+        ys = np.empty(0)
+        attempts = 0
+        while len(placed) < s.count:
+            batch = self.np_random.uniform(lo, hi, size=(64, 2))
+            for x, y in batch.tolist():
+                attempts += 1
+                if (x - centre) ** 2 + (y - centre) ** 2 < s.spawn_clearance**2:
+                    continue
+                if len(placed) and np.min((xs - x) ** 2 + (ys - y) ** 2) < s.min_spacing**2:
+                    continue
+                placed.append((x, y))
+                xs = np.append(xs, x)
+                ys = np.append(ys, y)
+                if len(placed) == s.count:
+                    break
+            if attempts > 10_000 * max(s.count, 1):
+                raise RuntimeError(
+                    f"could not place {s.count} soldiers {s.min_spacing} m apart; lower soldiers.count "
+                    "or soldiers.min_spacing"
+                )
+        self.soldier_x[:] = xs
+        self.soldier_y[:] = ys
+
+    def _build_space(self) -> None:
+        c = self.config
+        space = pymunk.Space()
+        for x0, y0, x1, y1 in self._walls.tolist():
+            wall = pymunk.Segment(space.static_body, (x0, y0), (x1, y1), 0.0)
+            wall.collision_type = _WALL
+            wall.friction = 0.0
+            space.add(wall)
+        self._soldier_shapes = []
+        for x, y in zip(self.soldier_x.tolist(), self.soldier_y.tolist(), strict=True):
+            shape = pymunk.Circle(space.static_body, c.soldiers.radius, offset=(x, y))
+            shape.collision_type = _SOLDIER
+            shape.friction = 0.0
+            self._soldier_shapes.append(shape)
+            space.add(shape)
+        body = pymunk.Body(1.0, float("inf"))
+        body.position = (c.size / 2, c.size / 2)
+        shape = pymunk.Circle(body, c.agent.radius)
+        shape.collision_type = _AGENT
+        shape.friction = 0.0
+        space.add(body, shape)
+        space.on_collision(_AGENT, _WALL, begin=self._on_wall_contact)
+        self.space = space
+        self.agent = body
+
+    def _on_wall_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
+        self._new_wall_contacts += 1
+
+    # -- gymnasium API -------------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        """Place the soldiers and the agent from the seeded generator; return (obs, info)."""
+        super().reset(seed=seed)
+        self._place_soldiers()
+        self.alive[:] = True
+        self._build_space()
+        self.heading = float(self.np_random.uniform(-math.pi, math.pi))
+        self.ammo = self.config.weapon.magazine
+        self.shots_since_reload = 0
+        self.enemies_left = self._n_enemies
+        self.stats = EpisodeStats()
+        self.last_events = 0
+        self.last_shot = None
+        self._new_wall_contacts = 0
+        return self._observe(), {}
+
+    def _observe(self) -> np.ndarray:
+        c = self.config
+        p = self.agent.position
+        obs = self._obs
+        sense(p.x, p.y, self.heading, self._offsets, c.sensor.range, self.soldier_x, self.soldier_y,
+              self.alive, self.soldier_side, c.soldiers.radius, self._walls, obs)
+        obs[-2] = self.ammo / c.weapon.magazine
+        obs[-1] = 1.0 if self.shots_since_reload else 0.0
+        return obs.copy()
+
+    def _fire(self) -> float:
+        c, st = self.config, self.stats
+        if self.ammo == 0:
+            st.dry_fires += 1
+            self.last_events |= EVENT_DRY_FIRE
+            return c.rewards.miss
+        self.ammo -= 1
+        self.shots_since_reload += 1
+        p = self.agent.position
+        dx, dy = math.cos(self.heading), math.sin(self.heading)
+        t, j, _ = first_hit(p.x, p.y, dx, dy, c.weapon.range, self.soldier_x, self.soldier_y, self.alive,
+                            c.soldiers.radius, self._walls)
+        self.last_shot = (p.x, p.y, p.x + t * dx, p.y + t * dy)
+        if j < 0:
+            st.misses += 1
+            self.last_events |= EVENT_MISS
+            return c.rewards.miss
+        self.alive[j] = False
+        self.space.remove(self._soldier_shapes[j])
+        if self.soldier_side[j] == 0:
+            self.enemies_left -= 1
+            st.kills += 1
+            self.last_events |= EVENT_KILL
+            return c.rewards.enemy_kill
+        st.friendly_kills += 1
+        self.last_events |= EVENT_FRIENDLY_KILL
+        return c.rewards.friendly_kill
+
+    def _reload(self) -> float:
+        c = self.config
+        self.stats.reloads += 1
+        shots, self.shots_since_reload, self.ammo = self.shots_since_reload, 0, c.weapon.magazine
+        if shots:
+            self.last_events |= EVENT_RELOAD
+            return c.rewards.reload_with_shots
+        self.last_events |= EVENT_BAD_RELOAD
+        return c.rewards.reload_without_shots
+
+    def step(self, action: int):
+        """Carry out one decision; return (obs, reward, terminated, truncated, info)."""
+        c = self.config
+        a = int(action)
+        self.last_events = 0
+        self.last_shot = None
+        reward = 0.0
+        if a == FIRE:
+            reward = self._fire()
+        elif a == RELOAD:
+            reward = self._reload()
+        elif not 0 <= a < len(ACTIONS):
+            raise ValueError(f"action {action!r} is not in {self.action_space}")
+        speed = c.agent.forward_speed if a == FORWARD else -c.agent.backward_speed if a == BACKWARD else 0.0
+        turn = math.radians(c.agent.turn_rate) * c.dt
+        turn = turn if a == TURN_LEFT else -turn if a == TURN_RIGHT else 0.0
+        body, space, dt = self.agent, self.space, c.dt
+        self._new_wall_contacts = 0
+        for _ in range(c.process_interval):
+            self.heading += turn
+            body.velocity = (speed * math.cos(self.heading), speed * math.sin(self.heading))
+            space.step(dt)
+        self.heading = math.remainder(self.heading, math.tau)
+        if self._new_wall_contacts:
+            reward += c.rewards.wall_hit * self._new_wall_contacts
+            self.stats.wall_hits += self._new_wall_contacts
+            self.last_events |= EVENT_WALL_HIT
+        st = self.stats
+        st.steps += 1
+        st.episode_return += reward
+        terminated = self._n_enemies > 0 and self.enemies_left == 0
+        truncated = not terminated and st.steps >= c.episode_steps
+        info = {"episode_stats": asdict(st)} if terminated or truncated else {}
+        return self._observe(), reward, terminated, truncated, info
+
+    # -- for behaviors and inspection ----------------------------------------------------------
+    def percepts(self, obs: np.ndarray) -> dict[str, float]:
+        """The named percepts of an observation of this arena."""
+        return self.percept_reader.as_dict(obs)
+
+    @property
+    def agent_pose(self) -> tuple[float, float, float]:
+        """The agent's (x, y, heading in radians)."""
+        p = self.agent.position
+        return p.x, p.y, self.heading

@@ -1,0 +1,92 @@
+"""Compiled geometry for the sensor and the rifle: exact ray/circle and ray/segment intersection.
+
+pymunk moves the agent and resolves its contacts; these kernels answer "what does a ray from the
+agent hit first". pymunk's own ``segment_query_first`` gives the same answers (a test checks it)
+but costs ~2.7 us per ray through cffi, which made eleven rays most of a decision's time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+HIT_NONE, HIT_ENEMY, HIT_FRIENDLY, HIT_WALL = 0, 1, 2, 3
+
+
+@njit(cache=True, fastmath=False)
+def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragma: no cover - compiled
+    """Distance and target of the first thing on a ray: (t, soldier index or -1, hit a wall)."""
+    best = max_range
+    best_j = -1
+    wall = False
+    r2 = radius * radius
+    for j in range(sx.shape[0]):
+        if not alive[j]:
+            continue
+        ox = sx[j] - px
+        oy = sy[j] - py
+        proj = ox * dx + oy * dy
+        if proj <= 0.0 or proj - radius > best:
+            continue
+        perp2 = ox * ox + oy * oy - proj * proj
+        if perp2 >= r2:
+            continue
+        t = proj - math.sqrt(r2 - perp2)
+        if t < 0.0:
+            t = 0.0
+        if t < best:
+            best = t
+            best_j = j
+    for k in range(walls.shape[0]):
+        ax = walls[k, 0]
+        ay = walls[k, 1]
+        ex = walls[k, 2] - ax
+        ey = walls[k, 3] - ay
+        denom = dx * ey - dy * ex
+        if denom == 0.0:
+            continue
+        qx = ax - px
+        qy = ay - py
+        t = (qx * ey - qy * ex) / denom
+        u = (qx * dy - qy * dx) / denom
+        if t >= 0.0 and 0.0 <= u <= 1.0 and t < best:
+            best = t
+            best_j = -1
+            wall = True
+    return best, best_j, wall and best_j == -1
+
+
+@njit(cache=True)
+def sense(px, py, heading, offsets, max_range, sx, sy, alive, side, radius, walls, out):  # pragma: no cover
+    """Write each ray's [distance/range, none, enemy, friendly, wall] into ``out[5*i : 5*i+5]``."""
+    for i in range(offsets.shape[0]):
+        a = heading + offsets[i]
+        t, j, wall = first_hit(px, py, math.cos(a), math.sin(a), max_range, sx, sy, alive, radius, walls)
+        base = 5 * i
+        out[base] = t / max_range
+        out[base + 1] = 0.0
+        out[base + 2] = 0.0
+        out[base + 3] = 0.0
+        out[base + 4] = 0.0
+        if j >= 0:
+            out[base + 2 + side[j]] = 1.0
+        elif wall:
+            out[base + 4] = 1.0
+        else:
+            out[base + 1] = 1.0
+
+
+def ray_offsets(rays: int, fov_degrees: float) -> np.ndarray:
+    """Angles of the rays relative to the heading, leftmost (counter-clockwise) first."""
+    if rays == 1:
+        return np.zeros(1)
+    half = math.radians(fov_degrees) / 2
+    return np.linspace(half, -half, rays)
+
+
+def box_walls(size: float) -> np.ndarray:
+    """The four boundary walls of a ``size`` x ``size`` square as segments (x0, y0, x1, y1)."""
+    s = float(size)
+    return np.array([[0, 0, s, 0], [s, 0, s, s], [s, s, 0, s], [0, s, 0, 0]], dtype=np.float64)
