@@ -53,7 +53,9 @@ def _convert(value: Any, tp: Any, loc: Location, name: str, diags: Diagnostics) 
         return tuple(items) if origin is tuple else items
     if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
         return float(value)
-    if tp is Any or (isinstance(tp, type) and isinstance(value, tp) and not (tp is int and isinstance(value, bool))):
+    if tp is Any or (
+        isinstance(tp, type) and isinstance(value, tp) and not (tp is int and isinstance(value, bool))
+    ):
         return value
     diags.error(loc, f"'{name}' must be {_type_name(tp)}, got {value!r}")
     return None
@@ -106,6 +108,12 @@ def describe_fields(cls: type, prefix: str = "") -> list[tuple[str, str, Any, st
         if dataclasses.is_dataclass(default):
             rows += describe_fields(type(default), prefix=f"{prefix}{f.name}.")
         else:
-            rows.append((prefix + f.name, getattr(hints[f.name], "__name__", str(hints[f.name])), default,
-                         f.metadata.get("doc", "")))
+            rows.append(
+                (
+                    prefix + f.name,
+                    getattr(hints[f.name], "__name__", str(hints[f.name])),
+                    default,
+                    f.metadata.get("doc", ""),
+                )
+            )
     return rows

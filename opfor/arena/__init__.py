@@ -3,8 +3,11 @@
 from opfor.arena.config import ArenaConfig, load_arena
 from opfor.arena.killbox import ACTIONS, EVENT_NAMES, EpisodeStats, KillBoxEnv, episode_seed
 from opfor.arena.percepts import PERCEPT_NAMES, PERCEPTS, PerceptReader
+from opfor.behavior.base import Vocabulary
 
 ENV_ID = "opfor/KillBox-v0"
+VOCABULARY = Vocabulary(percepts=PERCEPT_NAMES, actions=ACTIONS)
+"""What a behavior written for the kill-box may read and do."""
 
 
 def register_envs() -> None:
@@ -21,6 +24,7 @@ __all__ = [
     "EVENT_NAMES",
     "PERCEPTS",
     "PERCEPT_NAMES",
+    "VOCABULARY",
     "ArenaConfig",
     "EpisodeStats",
     "KillBoxEnv",

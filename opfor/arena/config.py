@@ -37,7 +37,9 @@ class WeaponConfig:
     """The agent's rifle: hitscan along the heading."""
 
     magazine: int = field(10, "rounds per magazine", min=1)
-    range: float = field(150.0, "hitscan range in m (the first soldier on the line within it is hit)", min=0.1)
+    range: float = field(
+        150.0, "hitscan range in m (the first soldier on the line within it is hit)", min=0.1
+    )
 
 
 @dataclass(frozen=True)
@@ -47,7 +49,9 @@ class SensorConfig:
     rays: int = field(11, "number of rays, odd so that one ray lies on the heading", min=1)
     fov: float = field(120.0, "field of view in degrees, spread evenly over the rays", min=0.0, max=360.0)
     range: float = field(30.0, "ray length in m; distances are divided by it", min=0.1)
-    block_distance: float = field(3.0, "blocked_ahead: a central ray hits something closer than this, m", min=0.0)
+    block_distance: float = field(
+        3.0, "blocked_ahead: a central ray hits something closer than this, m", min=0.0
+    )
 
 
 @dataclass(frozen=True)
@@ -100,7 +104,9 @@ def load_arena(path: str | Path) -> ArenaConfig:
 def check_arena(config: ArenaConfig, diags: Diagnostics, where: Location | None = None) -> None:
     """Relations between fields that no single field's bounds express."""
     if config.sensor.rays % 2 == 0:
-        diags.error(where, f"sensor.rays must be odd so that one ray lies on the heading, got {config.sensor.rays}")
+        diags.error(
+            where, f"sensor.rays must be odd so that one ray lies on the heading, got {config.sensor.rays}"
+        )
     s = config.soldiers
     usable = config.size - 2 * s.wall_margin
     if usable <= 0:
@@ -110,4 +116,3 @@ def check_arena(config: ArenaConfig, diags: Diagnostics, where: Location | None 
     # Disc packing bound: more soldiers than fit at this spacing can never be placed.
     if s.count and s.min_spacing > 0 and s.count * (s.min_spacing**2) * 0.9 > usable**2:
         diags.error(where, f"{s.count} soldiers at min_spacing {s.min_spacing} m do not fit in the arena")
-

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -20,9 +20,15 @@ ACTIONS: tuple[str, ...] = ("noop", "forward", "backward", "turn_left", "turn_ri
 NOOP, FORWARD, BACKWARD, TURN_LEFT, TURN_RIGHT, FIRE, RELOAD = range(len(ACTIONS))
 
 # Bits of KillBoxEnv.last_events: what happened during the last decision.
-EVENT_KILL, EVENT_FRIENDLY_KILL, EVENT_MISS, EVENT_DRY_FIRE, EVENT_RELOAD, EVENT_BAD_RELOAD, EVENT_WALL_HIT = (
-    1 << i for i in range(7)
-)
+(
+    EVENT_KILL,
+    EVENT_FRIENDLY_KILL,
+    EVENT_MISS,
+    EVENT_DRY_FIRE,
+    EVENT_RELOAD,
+    EVENT_BAD_RELOAD,
+    EVENT_WALL_HIT,
+) = (1 << i for i in range(7))
 EVENT_NAMES = {
     EVENT_KILL: "kill",
     EVENT_FRIENDLY_KILL: "friendly kill",
@@ -120,7 +126,7 @@ class KillBoxEnv(gym.Env):
     - v0: first version.
     """
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self, config: ArenaConfig | None = None, arena: str | Path | None = None):
         if config is not None and arena is not None:
@@ -226,8 +232,20 @@ class KillBoxEnv(gym.Env):
         c = self.config
         p = self.agent.position
         obs = self._obs
-        sense(p.x, p.y, self.heading, self._offsets, c.sensor.range, self.soldier_x, self.soldier_y,
-              self.alive, self.soldier_side, c.soldiers.radius, self._walls, obs)
+        sense(
+            p.x,
+            p.y,
+            self.heading,
+            self._offsets,
+            c.sensor.range,
+            self.soldier_x,
+            self.soldier_y,
+            self.alive,
+            self.soldier_side,
+            c.soldiers.radius,
+            self._walls,
+            obs,
+        )
         obs[-2] = self.ammo / c.weapon.magazine
         obs[-1] = 1.0 if self.shots_since_reload else 0.0
         return obs.copy()
@@ -242,8 +260,18 @@ class KillBoxEnv(gym.Env):
         self.shots_since_reload += 1
         p = self.agent.position
         dx, dy = math.cos(self.heading), math.sin(self.heading)
-        t, j, _ = first_hit(p.x, p.y, dx, dy, c.weapon.range, self.soldier_x, self.soldier_y, self.alive,
-                            c.soldiers.radius, self._walls)
+        t, j, _ = first_hit(
+            p.x,
+            p.y,
+            dx,
+            dy,
+            c.weapon.range,
+            self.soldier_x,
+            self.soldier_y,
+            self.alive,
+            c.soldiers.radius,
+            self._walls,
+        )
         self.last_shot = (p.x, p.y, p.x + t * dx, p.y + t * dy)
         if j < 0:
             st.misses += 1

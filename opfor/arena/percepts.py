@@ -27,7 +27,9 @@ PERCEPTS: tuple[Percept, ...] = (
     Percept("enemy_ahead", "bool", "the ray on the heading (the line of fire) hits an enemy first"),
     Percept("friendly_ahead", "bool", "the ray on the heading hits a friendly soldier first"),
     Percept("wall_ahead", "bool", "the ray on the heading hits a wall within sensor range"),
-    Percept("blocked_ahead", "bool", "one of the three central rays hits anything closer than block_distance"),
+    Percept(
+        "blocked_ahead", "bool", "one of the three central rays hits anything closer than block_distance"
+    ),
     Percept("enemy_left", "bool", "a ray left of the heading sees an enemy"),
     Percept("enemy_right", "bool", "a ray right of the heading sees an enemy"),
     Percept("friendly_left", "bool", "a ray left of the heading sees a friendly soldier"),
@@ -35,7 +37,9 @@ PERCEPTS: tuple[Percept, ...] = (
     Percept("enemies_visible", "number", "how many rays see an enemy"),
     Percept("friendlies_visible", "number", "how many rays see a friendly soldier"),
     Percept("enemy_distance", "number", "metres to the nearest enemy any ray sees (sensor range if none)"),
-    Percept("ahead_distance", "number", "metres to whatever the ray on the heading hits (sensor range if none)"),
+    Percept(
+        "ahead_distance", "number", "metres to whatever the ray on the heading hits (sensor range if none)"
+    ),
     Percept("ammo", "number", "rounds left in the magazine"),
     Percept("magazine_empty", "bool", "no rounds left"),
     Percept("magazine_full", "bool", "the magazine is full"),

@@ -1,0 +1,63 @@
+# The kill-box state machine of "A Comparison of Behavior Cloning Methods in Developing
+# Interactive Opposing-Force Agents": fire when an enemy is ahead, turn towards an enemy seen to
+# the left or right, move forward until blocked, then back off and turn away. Entering the
+# forward state always reloads first -- the authored habit the retention report checks for.
+kind: state_machine
+name: killbox
+description: Reference kill-box behavior from the paper.
+initial: advance
+
+from_any:
+  # An enemy on the line of fire interrupts everything, as long as there is a round to fire.
+  - to: engage
+    when: enemy_ahead and not magazine_empty
+
+states:
+  advance:
+    description: Move forward; reload on the way in, so the magazine is full before contact.
+    action: forward
+    on_enter: reload
+    transitions:
+      - to: back_off
+        when: blocked_ahead
+      - to: turn_left
+        when: enemy_left
+      - to: turn_right
+        when: enemy_right
+
+  engage:
+    description: Fire down the line while an enemy is on it; an empty magazine goes back to advance, which reloads.
+    action: fire
+    transitions:
+      - to: advance
+        when: magazine_empty or not enemy_ahead
+
+  turn_left:
+    # Between two rays an enemy is invisible for a few decisions, so the turn is timed: 24
+    # decisions of 3 degrees sweep more than the 60 degrees of half the field of view.
+    description: Turn towards an enemy seen on the left; give up once it has had time to come round.
+    action: turn_left
+    transitions:
+      - to: advance
+        when: time_in_state >= 24 and not enemy_left
+
+  turn_right:
+    description: Turn towards an enemy seen on the right; give up once it has had time to come round.
+    action: turn_right
+    transitions:
+      - to: advance
+        when: time_in_state >= 24 and not enemy_right
+
+  back_off:
+    description: Something is in the way; step back for a fixed time.
+    action: backward
+    transitions:
+      - to: turn_away
+        when: time_in_state >= 5
+
+  turn_away:
+    description: Turn away from the obstacle for a fixed time, then advance again.
+    action: turn_right
+    transitions:
+      - to: advance
+        when: time_in_state >= 12 and not blocked_ahead
