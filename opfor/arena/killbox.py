@@ -139,14 +139,14 @@ class KillBoxEnv(gym.Env):
         self.percept_reader = PerceptReader(c)
         self._offsets = ray_offsets(self.n_rays, c.sensor.fov)
         self._walls = box_walls(c.size)
-        self._n_enemies = round(c.soldiers.count * c.soldiers.enemy_fraction)
+        n_enemies = round(c.soldiers.count * c.soldiers.enemy_fraction)
         # side[j]: 0 enemy, 1 friendly -- the offset of its class bit in a ray's one-hot.
-        self.soldier_side = np.array(
-            [0] * self._n_enemies + [1] * (c.soldiers.count - self._n_enemies), dtype=np.int64
-        )
+        self._default_sides = np.array([0] * n_enemies + [1] * (c.soldiers.count - n_enemies), dtype=np.int64)
+        self.soldier_side = self._default_sides
         self.soldier_x = np.zeros(c.soldiers.count)
         self.soldier_y = np.zeros(c.soldiers.count)
         self.alive = np.zeros(c.soldiers.count, dtype=np.bool_)
+        self._n_enemies = n_enemies
         self._obs = np.zeros(self.observation_space.shape, np.float32)
         self.space: pymunk.Space | None = None
         self.stats = EpisodeStats()
@@ -180,10 +180,11 @@ class KillBoxEnv(gym.Env):
                     f"could not place {s.count} soldiers {s.min_spacing} m apart; lower soldiers.count "
                     "or soldiers.min_spacing"
                 )
-        self.soldier_x[:] = xs
-        self.soldier_y[:] = ys
+        self.soldier_x = xs
+        self.soldier_y = ys
+        self.soldier_side = self._default_sides
 
-    def _build_space(self) -> None:
+    def _build_space(self, position: tuple[float, float]) -> None:
         c = self.config
         space = pymunk.Space()
         for x0, y0, x1, y1 in self._walls.tolist():
@@ -199,7 +200,7 @@ class KillBoxEnv(gym.Env):
             self._soldier_shapes.append(shape)
             space.add(shape)
         body = pymunk.Body(1.0, float("inf"))
-        body.position = (c.size / 2, c.size / 2)
+        body.position = position
         shape = pymunk.Circle(body, c.agent.radius)
         shape.collision_type = _AGENT
         shape.friction = 0.0
@@ -213,12 +214,34 @@ class KillBoxEnv(gym.Env):
 
     # -- gymnasium API -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
-        """Place the soldiers and the agent from the seeded generator; return (obs, info)."""
+        """Place the soldiers and the agent from the seeded generator; return (obs, info).
+
+        ``options`` can script a scenario instead (tests, tutorials, designers' test cases):
+        ``soldiers`` a list of ``(x, y, "enemy" | "friendly")``, ``agent_position`` ``(x, y)``,
+        ``agent_heading`` in degrees.
+        """
         super().reset(seed=seed)
+        options = dict(options or {})
+        unknown = set(options) - {"soldiers", "agent_position", "agent_heading"}
+        if unknown:
+            raise ValueError(
+                f"unknown reset options {sorted(unknown)}; known: soldiers, agent_position, agent_heading"
+            )
         self._place_soldiers()
-        self.alive[:] = True
-        self._build_space()
         self.heading = float(self.np_random.uniform(-math.pi, math.pi))
+        if "soldiers" in options:
+            scripted = list(options["soldiers"])
+            self.soldier_x = np.array([float(x) for x, _, _ in scripted])
+            self.soldier_y = np.array([float(y) for _, y, _ in scripted])
+            self.soldier_side = np.array(
+                [{"enemy": 0, "friendly": 1}[side] for _, _, side in scripted], np.int64
+            )
+        if "agent_heading" in options:
+            self.heading = math.radians(float(options["agent_heading"]))
+        self._n_enemies = int(np.sum(self.soldier_side == 0))
+        self.alive = np.ones(len(self.soldier_x), dtype=np.bool_)
+        centre = self.config.size / 2
+        self._build_space(tuple(options.get("agent_position", (centre, centre))))
         self.ammo = self.config.weapon.magazine
         self.shots_since_reload = 0
         self.enemies_left = self._n_enemies
