@@ -40,6 +40,7 @@ EVENT_NAMES = {
 }
 
 _AGENT, _WALL, _SOLDIER = 1, 2, 3
+_WALL_RADIUS = 1.0
 
 
 @dataclass
@@ -187,8 +188,11 @@ class KillBoxEnv(gym.Env):
     def _build_space(self, position: tuple[float, float]) -> None:
         c = self.config
         space = pymunk.Space()
-        for x0, y0, x1, y1 in self._walls.tolist():
-            wall = pymunk.Segment(space.static_body, (x0, y0), (x1, y1), 0.0)
+        # Thick walls whose inner faces are the arena's edges: a body pushed at constant speed
+        # tunnels through a zero-width segment, never through a metre of wall.
+        r, lo, hi = _WALL_RADIUS, -_WALL_RADIUS, c.size + _WALL_RADIUS
+        for a, b in (((lo, lo), (hi, lo)), ((hi, lo), (hi, hi)), ((hi, hi), (lo, hi)), ((lo, hi), (lo, lo))):
+            wall = pymunk.Segment(space.static_body, a, b, r)
             wall.collision_type = _WALL
             wall.friction = 0.0
             space.add(wall)
