@@ -89,7 +89,9 @@ def test_soldier_placement_respects_spacing_and_clearance():
 
 def scenario(soldiers, heading=0.0, position=(50.0, 50.0), **config_changes):
     env = KillBoxEnv(replace(ArenaConfig(), **config_changes))
-    obs, _ = env.reset(seed=0, options={"soldiers": soldiers, "agent_heading": heading, "agent_position": position})
+    obs, _ = env.reset(
+        seed=0, options={"soldiers": soldiers, "agent_heading": heading, "agent_position": position}
+    )
     return env, obs
 
 
@@ -173,14 +175,16 @@ def test_turning_follows_turn_rate_and_process_interval():
     cfg = ArenaConfig()
     env, _ = scenario([(10, 10, "enemy")], heading=0.0)
     env.step(TURN_LEFT)
-    assert env.agent_pose[2] == pytest.approx(math.radians(cfg.agent.turn_rate) * cfg.dt * cfg.process_interval)
+    assert env.agent_pose[2] == pytest.approx(
+        math.radians(cfg.agent.turn_rate) * cfg.dt * cfg.process_interval
+    )
 
 
 # -- sensor -----------------------------------------------------------------------------------
 
 
 def test_observation_layout_matches_the_docstring():
-    env, obs = scenario([(60, 50, "enemy"), (50, 60, "friendly")], heading=0.0)
+    _, obs = scenario([(60, 50, "enemy"), (50, 60, "friendly")], heading=0.0)
     centre = 5
     assert obs[5 * centre] == pytest.approx((10 - 0.75) / 30)
     assert obs[5 * centre + 1 : 5 * centre + 5].tolist() == [0, 1, 0, 0]

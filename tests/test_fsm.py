@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import textwrap
 
 import pytest
@@ -30,8 +31,11 @@ def machine(tmp_path, text, warnings=None):
 def errors_of(tmp_path, text):
     with pytest.raises(OpforError) as info:
         machine(tmp_path, text)
-    return [(d.location.line if d.location else 0, d.message) for d in info.value.diagnostics
-            if d.severity == "error"]
+    return [
+        (d.location.line if d.location else 0, d.message)
+        for d in info.value.diagnostics
+        if d.severity == "error"
+    ]
 
 
 TWO_STATES = """
@@ -88,7 +92,9 @@ def test_reset_returns_to_the_initial_state(tmp_path):
 
 
 def test_from_any_interrupts_first_and_initial_on_enter_runs_first(tmp_path):
-    m = machine(tmp_path, """
+    m = machine(
+        tmp_path,
+        """
         initial: walk
         from_any:
           - {to: shoot, when: enemy_ahead}
@@ -97,7 +103,8 @@ def test_from_any_interrupts_first_and_initial_on_enter_runs_first(tmp_path):
           shoot:
             action: fire
             transitions: [{to: walk, when: not enemy_ahead}]
-    """)
+    """,
+    )
     assert m.act(percepts()) == A["reload"]  # entering the initial state
     assert m.act(percepts()) == A["forward"]
     assert m.act(percepts(enemy_ahead=1)) == A["fire"]
@@ -115,7 +122,7 @@ def test_reference_machine_reloads_whenever_it_enters_advance(fsm):
         labels.append((fsm.label, action))
 
     rollout(BehaviorAgent(fsm), ArenaConfig(), episodes=2, seed=0, on_step=hook)
-    entries = [a1 for (l0, _), (l1, a1) in zip(labels, labels[1:], strict=False) if l1 == "advance" != l0]
+    entries = [a1 for (l0, _), (l1, a1) in itertools.pairwise(labels) if l1 == "advance" != l0]
     assert len(entries) > 20 and set(entries) == {A["reload"]}
 
 
@@ -126,12 +133,16 @@ def test_reference_machine_has_timed_states(fsm):
 
 def test_unreachable_state_is_a_warning(tmp_path):
     warnings = []
-    machine(tmp_path, """
+    machine(
+        tmp_path,
+        """
         initial: a
         states:
           a: {action: noop}
           b: {action: fire}
-    """, warnings)
+    """,
+        warnings,
+    )
     assert len(warnings) == 1 and "state 'b' is unreachable" in warnings[0].message
     assert warnings[0].location.line == 5
 
@@ -145,21 +156,26 @@ def test_yaml_syntax_error(tmp_path):
 
 
 def test_unknown_keys_with_suggestions(tmp_path):
-    errs = errors_of(tmp_path, """
+    errs = errors_of(
+        tmp_path,
+        """
         initial: a
         stats: {}
         states:
           a:
             acton: noop
             transitions: [{to: a, whn: true}]
-    """)
+    """,
+    )
     assert any(line == 3 and "unknown key 'stats'" in m and "did you mean 'states'" in m for line, m in errs)
     assert any(line == 6 and "unknown key 'acton'" in m and "did you mean 'action'" in m for line, m in errs)
     assert any(line == 7 and "unknown key 'whn'" in m for line, m in errs)
 
 
 def test_unknown_percept_and_action(tmp_path):
-    errs = errors_of(tmp_path, """
+    errs = errors_of(
+        tmp_path,
+        """
         initial: a
         states:
           a:
@@ -167,28 +183,34 @@ def test_unknown_percept_and_action(tmp_path):
             transitions:
               - to: a
                 when: enemy_ahaed and ammo > 0
-    """)
+    """,
+    )
     assert errs[0][0] == 5 and "unknown action 'fier'" in errs[0][1] and "did you mean 'fire'" in errs[0][1]
     assert errs[1][0] == 8 and "unknown name 'enemy_ahaed'" in errs[1][1] and "'enemy_ahead'" in errs[1][1]
 
 
 def test_condition_error_column_points_into_the_condition(tmp_path):
     path = tmp_path / "m.yaml"
-    path.write_text("initial: a\nstates:\n  a:\n    action: noop\n    transitions:\n"
-                    "      - {to: a, when: \"ammo > 1 and and\"}\n")
+    path.write_text(
+        "initial: a\nstates:\n  a:\n    action: noop\n    transitions:\n"
+        '      - {to: a, when: "ammo > 1 and and"}\n'
+    )
     with pytest.raises(OpforError) as info:
         load_behavior(path, VOCABULARY)
     assert str(info.value).startswith(f"{path}:6:37: error: in condition 'ammo > 1 and and'")
 
 
 def test_unknown_target_and_initial_and_missing_initial(tmp_path):
-    errs = errors_of(tmp_path, """
+    errs = errors_of(
+        tmp_path,
+        """
         initial: b
         states:
           a:
             action: noop
             transitions: [{to: c, when: true}]
-    """)
+    """,
+    )
     assert any(line == 6 and "unknown target state 'c'" in m for line, m in errs)
     assert any(line == 2 and "initial state 'b' is not a state" in m for line, m in errs)
     errs = errors_of(tmp_path, "states:\n  a: {action: noop}\n")
@@ -196,33 +218,40 @@ def test_unknown_target_and_initial_and_missing_initial(tmp_path):
 
 
 def test_missing_pieces(tmp_path):
-    errs = errors_of(tmp_path, """
+    errs = errors_of(
+        tmp_path,
+        """
         initial: a
         states:
           a:
             transitions: [{when: true}, {to: a}]
-    """)
+    """,
+    )
     text = " | ".join(m for _, m in errs)
     assert "has no 'action'" in text and "has no 'to'" in text and "has no 'when'" in text
 
 
 def test_all_errors_of_a_file_are_reported_at_once(tmp_path):
-    errs = errors_of(tmp_path, """
+    errs = errors_of(
+        tmp_path,
+        """
         initial: a
         states:
           a: {action: jump}
           b: {action: fly}
-    """)
+    """,
+    )
     assert [line for line, _ in errs] == [4, 5]
 
 
 def test_no_states_and_non_mapping(tmp_path):
     assert "needs 'states:'" in errors_of(tmp_path, "initial: a\n")[0][1]
-    assert "must be a YAML mapping" in str(pytest.raises(OpforError, machine, tmp_path, "- a\n- b\n").value)
+    with pytest.raises(OpforError, match="must be a YAML mapping"):
+        machine(tmp_path, "- a\n- b\n")
 
 
 def test_unknown_kind(tmp_path):
-    with pytest.raises(OpforError, match="unknown kind 'state_mashine'.*did you mean 'state_machine'"):
+    with pytest.raises(OpforError, match=r"unknown kind 'state_mashine'.*did you mean 'state_machine'"):
         machine(tmp_path, "kind: state_mashine\n")
 
 
