@@ -90,7 +90,8 @@ def main() -> None:
     fsm_rate = env_rate(args.steps, config, FsmDecider(config))
     print(
         f"arena bare_steps_per_s={bare:.0f} random_steps_per_s={random_rate:.0f} "
-        f"fsm_steps_per_s={fsm_rate:.0f} random_ratio={random_rate / bare:.2f} fsm_ratio={fsm_rate / bare:.2f}"
+        f"fsm_steps_per_s={fsm_rate:.0f} random_ratio={random_rate / bare:.2f} "
+        f"fsm_ratio={fsm_rate / bare:.2f}"
     )
 
 
