@@ -61,3 +61,23 @@ states:
     transitions:
       - to: advance
         when: time_in_state >= 12 and not blocked_ahead
+
+# What a cloned or refined policy must keep of this behavior: `opfor retention` checks these
+# (docs/retention.md). The machine's own rollouts meet every one of them at 100%.
+retention:
+  reload-on-forward:
+    description: Whenever it starts moving forward from any other action, it has just reloaded.
+    when: becomes(action == forward)
+    expect: prev(action) == reload
+    threshold: 0.95
+
+  fire-only-at-enemies:
+    description: It fires only down a line of fire that an enemy is on.
+    when: action == fire
+    expect: enemy_ahead
+    threshold: 0.95
+
+  no-friendly-fire:
+    description: No episode with a friendly soldier shot.
+    per_episode: friendly_kills <= 0
+    threshold: 0.95

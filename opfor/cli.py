@@ -18,7 +18,7 @@ from pathlib import Path
 
 from opfor.errors import Diagnostic, OpforError
 
-COMMAND_MODULES = ("opfor.cli_authoring",)
+COMMAND_MODULES = ("opfor.cli_authoring", "opfor.cli_retention", "opfor.cli_data", "opfor.cli_inspect")
 
 EXIT_OK, EXIT_USER_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 130
 

@@ -1,0 +1,101 @@
+"""``opfor retention``: check a policy (or another behavior) against an authored behavior; write the report.
+
+Exit status: 0 when every checked source meets every rule, 3 when one does not (a gate for a
+designer's CI), 1 on bad input.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from rich.console import Console
+from rich.table import Table
+
+from opfor.cli_authoring import add_arena_option, check_episodes, load_checked_behavior
+from opfor.retention.rules import parse_retain
+
+EXIT_RULE_FAILED = 3
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Register ``opfor retention``."""
+    p = sub.add_parser(
+        "retention",
+        help="check that a policy kept an authored behavior's rules; write report.md/.html/retention.json",
+        description=(
+            "Roll POLICY (a run directory or another behavior file) out beside the authored behavior, "
+            "check the behavior's retention rules, shadow agreement and action-transition fingerprint, "
+            "and write DIR/report.md, DIR/report.html and DIR/retention.json. Exit 0 when every rule "
+            "meets its threshold, 3 when one does not, 1 on bad input."
+        ),
+    )
+    p.add_argument("policy", metavar="POLICY", help="a policy run directory or a behavior file")
+    p.add_argument(
+        "--behavior", required=True, metavar="FILE", help="the authored behavior (its retention: rules)"
+    )
+    p.add_argument(
+        "--against", metavar="OTHER", help="a second run dir or behavior file, side by side in the report"
+    )
+    p.add_argument(
+        "--episodes", type=int, default=50, help="episodes per source (default 50, the paper's count)"
+    )
+    p.add_argument("--seed", type=int, default=0, help="seed; episode k uses episode_seed(seed, k)")
+    p.add_argument("--out", required=True, metavar="DIR", help="report directory (created if needed)")
+    p.add_argument(
+        "--retain",
+        action="append",
+        default=[],
+        metavar="RULE>=X",
+        help="override a rule's threshold, e.g. reload-on-forward>=0.99 (repeatable)",
+    )
+    add_arena_option(p)
+    p.set_defaults(func=cmd_retention)
+
+
+def cmd_retention(args: argparse.Namespace) -> int:
+    """Build and write the report; print the rule table; return 0 or 3."""
+    from opfor.retention.report import build_report, write_report
+
+    check_episodes(args.episodes)
+    thresholds = dict(parse_retain(text) for text in args.retain)
+    behavior = load_checked_behavior(args.behavior)
+    report = build_report(
+        args.policy,
+        behavior,
+        against=args.against,
+        arena=args.arena,
+        episodes=args.episodes,
+        seed=args.seed,
+        thresholds=thresholds,
+    )
+    paths = write_report(report, args.out)
+    for w in report.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    print_rule_table(report)
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0 if report.passed else EXIT_RULE_FAILED
+
+
+def print_rule_table(report) -> None:
+    """The rules table of a report, one column per source, with the verdict."""
+    table = Table(title=f"retention against {report.reference.behavior.name}")
+    table.add_column("rule")
+    table.add_column("threshold", justify="right")
+    for r in report.results:
+        table.add_column(r.source.name, justify="right")
+    for rule in report.rules:
+        cells = []
+        for r in report.results:
+            rr = r.rule(rule.name)
+            rate = "never triggered" if rr.rate is None else f"{rr.rate:.1%}"
+            cells.append(f"[{'green' if rr.passed else 'red'}]{rate}[/]")
+        table.add_row(rule.name, f"{rule.threshold:.1%}", *cells)
+    table.add_section()
+    table.add_row("agreement", "", "", *(f"{s.agreement.overall:.1%}" for s in report.subjects))
+    table.add_row("mean return", "", *(f"{r.summary['mean']:.2f}" for r in report.results))
+    console = Console(width=None if sys.stdout.isatty() else 120)
+    console.print(table)
+    for s in report.subjects:
+        verdict = "[green]PASS[/]" if s.passed else f"[red]FAIL[/] ({', '.join(s.failures)})"
+        console.print(f"{s.source.name}: {verdict}")

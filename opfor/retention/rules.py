@@ -1,0 +1,396 @@
+"""Retention rules: what a designer writes under ``retention:`` in a behavior file, and their checking.
+
+    retention:
+      reload-on-forward:
+        description: Whenever it starts moving forward, it has just reloaded.
+        when: becomes(action == forward)
+        expect: prev(action) == reload
+        threshold: 0.95
+      no-friendly-fire:
+        per_episode: friendly_kills <= 0
+        threshold: 1.0
+
+A **step rule** (``when`` + ``expect``) is checked at every decision where ``when`` holds (every
+decision when ``when`` is left out); its rate is the fraction of those decisions at which
+``expect`` holds, pooled over all episodes. A **per-episode rule** (``per_episode``) is checked
+once per episode; its rate is the fraction of episodes where it holds. A rule passes when its
+rate is at least its ``threshold`` and it was checked at least ``min_triggers`` times (default
+0: a rule never triggered passes, and the report says so). Expressions: :mod:`opfor.retention.lang`.
+
+Rules parse from the raw ``retention`` node of any behavior kind: they need only the behavior's
+vocabulary (percepts, actions) and its labels (state names or tree paths).
+"""
+
+from __future__ import annotations
+
+import re
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from opfor.behavior import Behavior
+from opfor.behavior.expr import Binary, ExprError, parse_expr
+from opfor.errors import Diagnostic, Diagnostics, Location, OpforError, did_you_mean
+from opfor.retention.lang import Compiler, EpisodeScope, StepScope, Value, compile_rule_expr
+from opfor.retention.measures import wilson_interval
+from opfor.retention.trace import EPISODE_TOTALS, Trace, step_columns
+from opfor.yamlio import YMap, load_yaml_text
+
+RULE_KEYS = ("description", "when", "expect", "per_episode", "threshold", "min_triggers")
+RULE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
+MAX_VIOLATIONS = 5  # examples kept per rule for the report
+CONTEXT = 3  # decisions of context either side of a violation
+
+
+@dataclass(frozen=True)
+class Rule:
+    """One compiled retention rule."""
+
+    name: str
+    description: str
+    kind: str  # "step" or "episode"
+    threshold: float
+    min_triggers: int
+    location: Location
+    when: str = "true"
+    expect: str = ""
+    per_episode: str = ""
+    _when: Value | None = field(default=None, repr=False, compare=False)
+    _test: Value | None = field(default=None, repr=False, compare=False)
+    _subject: Value | None = field(
+        default=None, repr=False, compare=False
+    )  # left of a per_episode comparison
+
+    @property
+    def text(self) -> str:
+        """The rule as one line: ``when => expect`` or ``per episode: ...``."""
+        if self.kind == "episode":
+            return f"per episode: {self.per_episode}"
+        return f"when {self.when}: expect {self.expect}"
+
+    def with_threshold(self, threshold: float) -> Rule:
+        """The same rule with another threshold (``--retain RULE>=X``)."""
+        return replace(self, threshold=threshold)
+
+    def evaluate(self, trace: Trace) -> RuleResult:
+        """Check the rule over a trace."""
+        assert self._test is not None
+        if self.kind == "episode":
+            return self._evaluate_episodes(trace)
+        n = len(trace)
+        trig = np.broadcast_to(self._when.fn(trace), (n,)) if self._when else np.ones(n, dtype=bool)
+        ok = np.broadcast_to(self._test.fn(trace), (n,))
+        at = trace.starts[:-1]
+        per_trig = np.add.reduceat(trig.astype(np.int64), at)
+        bad = trig & ~ok
+        per_bad = np.add.reduceat(bad.astype(np.int64), at)
+        triggers, violations = int(per_trig.sum()), int(per_bad.sum())
+        examples = [_step_example(trace, int(i)) for i in np.flatnonzero(bad)[:MAX_VIOLATIONS]]
+        per_episode = [
+            None if t == 0 else float((t - b) / t)
+            for t, b in zip(per_trig.tolist(), per_bad.tolist(), strict=True)
+        ]
+        return self._result(triggers - violations, triggers, "decisions", per_episode, examples)
+
+    def _evaluate_episodes(self, trace: Trace) -> RuleResult:
+        ok = np.broadcast_to(self._test.fn(trace), (trace.num_episodes,)).astype(bool)
+        subject = np.broadcast_to(self._subject.fn(trace), (trace.num_episodes,)) if self._subject else None
+        examples = [
+            {
+                "episode": int(k),
+                "seed": trace.episodes[k].seed,
+                "value": None if subject is None else float(subject[k]),
+            }
+            for k in np.flatnonzero(~ok)[:MAX_VIOLATIONS]
+        ]
+        n = trace.num_episodes
+        return self._result(int(ok.sum()), n, "episodes", [float(x) for x in ok], examples)
+
+    def _result(
+        self, satisfied: int, triggers: int, unit: str, per_episode: list, examples: list[dict]
+    ) -> RuleResult:
+        rate = satisfied / triggers if triggers else None
+        if triggers < self.min_triggers:
+            passed = False
+            reason = f"checked at {triggers} {unit}, fewer than min_triggers {self.min_triggers}"
+        elif rate is None:
+            passed, reason = True, f"never triggered (no {unit} where '{self.when}' holds): passes vacuously"
+        else:
+            # A rate computed from integers can sit a rounding error under a threshold it meets.
+            passed = rate >= self.threshold - 1e-12
+            reason = (
+                f"{rate:.1%} of {triggers} {unit} {'meets' if passed else 'is below'} "
+                f"the threshold {self.threshold:.1%}"
+            )
+        return RuleResult(
+            name=self.name,
+            kind=self.kind,
+            threshold=self.threshold,
+            rate=rate,
+            satisfied=satisfied,
+            triggers=triggers,
+            unit=unit,
+            passed=passed,
+            reason=reason,
+            interval=wilson_interval(satisfied, triggers),
+            per_episode=per_episode,
+            violations=examples,
+        )
+
+
+def _step_example(trace: Trace, row: int) -> dict:
+    ep = int(trace.episode_index[row])
+    lo, hi = max(int(trace.starts[ep]), row - CONTEXT), min(int(trace.starts[ep + 1]), row + CONTEXT + 1)
+    return {
+        "episode": ep,
+        "seed": trace.episodes[ep].seed,
+        "step": int(trace.step_index[row]),
+        "actions": [trace.action_names[a] for a in trace.actions[lo:hi].tolist()],
+        "at": row - lo,  # index of the violating decision within "actions"
+        "shadow": trace.action_names[int(trace.shadow[row])],
+        "label": trace.label_names[int(trace.labels[row])],
+    }
+
+
+@dataclass(frozen=True)
+class RuleResult:
+    """One rule checked over one source's trace."""
+
+    name: str
+    kind: str
+    threshold: float
+    rate: float | None  # None when never triggered
+    satisfied: int
+    triggers: int  # decisions (step rules) or episodes (per-episode rules) checked
+    unit: str
+    passed: bool
+    reason: str
+    interval: tuple[float, float] | None  # 95% Wilson interval of the rate
+    per_episode: list[float | None]  # step rules: rate in each episode; per-episode rules: 1/0
+    violations: list[dict]  # up to MAX_VIOLATIONS examples with context
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict."""
+        return {
+            "name": self.name,
+            "kind": self.kind,
+            "threshold": self.threshold,
+            "rate": self.rate,
+            "satisfied": self.satisfied,
+            "triggers": self.triggers,
+            "unit": self.unit,
+            "passed": self.passed,
+            "reason": self.reason,
+            "interval": list(self.interval) if self.interval else None,
+            "per_episode": self.per_episode,
+            "violations": self.violations,
+        }
+
+
+def retention_node(behavior: Behavior) -> tuple[Any, Location]:
+    """The raw ``retention`` node of a behavior (any kind) and where it is written."""
+    if hasattr(behavior, "retention_spec"):
+        spec = behavior.retention_spec
+    else:
+        # A kind whose builder does not keep the node: read it again from the behavior's text.
+        top = load_yaml_text(behavior.text, behavior.source)
+        spec = top.get("retention") if isinstance(top, YMap) else None
+    loc = getattr(spec, "location", None) or Location(behavior.source)
+    return spec, loc
+
+
+def parse_rules(node: Any, where: Location, behavior: Behavior, diags: Diagnostics) -> list[Rule]:
+    """Validate and compile a ``retention`` mapping for ``behavior``'s vocabulary and labels."""
+    if node is None:
+        return []
+    if not isinstance(node, YMap):
+        diags.error(
+            where,
+            "'retention' must be a mapping from rule names to rules, e.g.\n"
+            "  retention:\n    reload-on-forward:\n      when: becomes(action == forward)\n"
+            "      expect: prev(action) == reload\n      threshold: 0.95",
+        )
+        return []
+    vocab = behavior.vocabulary
+    steps = StepScope(step_columns(tuple(vocab.percepts)), vocab.actions, behavior.labels)
+    episodes = EpisodeScope(EPISODE_TOTALS, steps)
+    rules = []
+    for name, body in node.items():
+        rule = _parse_rule(str(name), node, body, steps, episodes, diags)
+        if rule is not None:
+            rules.append(rule)
+    return rules
+
+
+def _parse_rule(
+    name: str, parent: YMap, body: Any, steps: StepScope, episodes: EpisodeScope, diags: Diagnostics
+) -> Rule | None:
+    where = f"rule '{name}'"
+    if not RULE_NAME.fullmatch(name):
+        diags.error(
+            parent.key_loc(name),
+            f"rule name '{name}' may hold only letters, digits, '_', '-' and '.' "
+            "(it is typed in --retain NAME>=X)",
+        )
+    if not isinstance(body, YMap):
+        diags.error(
+            parent.value_loc(name),
+            f"{where} must be a mapping with 'expect' or 'per_episode', and 'threshold'",
+        )
+        return None
+    for key in body:
+        if key not in RULE_KEYS:
+            diags.error(
+                body.key_loc(key),
+                f"unknown key '{key}' in {where}{did_you_mean(str(key), RULE_KEYS)}; "
+                f"allowed: {', '.join(RULE_KEYS)}",
+            )
+    errors_before = len(diags.errors)
+    at = parent.key_loc(name)
+    threshold = _fraction(body, "threshold", where, at, diags)
+    min_triggers = 0
+    if "min_triggers" in body:
+        v = body["min_triggers"]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            diags.error(
+                body.value_loc("min_triggers"), f"'min_triggers' must be a whole number >= 0, got {v!r}"
+            )
+        else:
+            min_triggers = v
+    description = body.get("description", "")
+    if not isinstance(description, str):
+        diags.error(body.value_loc("description"), f"'description' of {where} must be text")
+    has_step = "expect" in body or "when" in body
+    if "per_episode" in body and has_step:
+        key = "expect" if "expect" in body else "when"
+        diags.error(
+            body.key_loc(key),
+            f"{where} has both 'per_episode' and '{key}': a rule is either checked per decision "
+            "(when/expect) or per episode (per_episode)",
+        )
+        return None
+    if "per_episode" not in body and "expect" not in body:
+        diags.error(
+            at,
+            f"{where} has no 'expect' (checked at each decision where 'when' holds) "
+            "and no 'per_episode' (checked once per episode)",
+        )
+        return None
+    compiled = {}
+    for key, scope in (("when", steps), ("expect", steps), ("per_episode", episodes)):
+        if key not in body:
+            continue
+        text = body[key]
+        if not isinstance(text, str | bool):
+            diags.error(body.value_loc(key), f"'{key}' of {where} must be a condition, got {text!r}")
+            continue
+        try:
+            compiled[key] = compile_rule_expr(text, scope, body.text_loc(key))
+        except OpforError as exc:
+            diags.extend(exc.diagnostics)
+    if len(diags.errors) > errors_before or threshold is None:
+        return None
+    common = dict(
+        name=name,
+        description=description,
+        threshold=threshold,
+        min_triggers=min_triggers,
+        location=at,
+    )
+    if "per_episode" in body:
+        text = _text(body["per_episode"])
+        return Rule(
+            kind="episode",
+            per_episode=text,
+            _test=compiled["per_episode"],
+            _subject=_comparison_subject(text, episodes),
+            **common,
+        )
+    return Rule(
+        kind="step",
+        when=_text(body.get("when", True)),
+        expect=_text(body["expect"]),
+        _when=compiled.get("when"),
+        _test=compiled["expect"],
+        **common,
+    )
+
+
+def _text(value: str | bool) -> str:
+    return str(value).lower() if isinstance(value, bool) else value
+
+
+def _comparison_subject(text: str, scope: EpisodeScope) -> Value | None:
+    # For "friendly_kills <= 0" the report shows each failing episode's friendly_kills.
+    node = parse_expr(text)
+    if not isinstance(node, Binary) or node.op not in ("<", "<=", ">", ">=", "==", "!="):
+        return None
+    try:
+        return Compiler(scope, text).number(node.left, "the report")
+    except ExprError:
+        return None
+
+
+def _fraction(body: YMap, key: str, where: str, at: Location, diags: Diagnostics) -> float | None:
+    if key not in body:
+        diags.error(
+            at,
+            f"{where} has no '{key}': the fraction of checks that must hold for it to pass "
+            f"(e.g. {key}: 0.95)",
+        )
+        return None
+    v = body[key]
+    if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+        diags.error(body.value_loc(key), f"'{key}' must be a fraction between 0 and 1 (e.g. 0.95), got {v!r}")
+        return None
+    return float(v)
+
+
+def load_rules(behavior: Behavior) -> list[Rule]:
+    """The compiled retention rules of a behavior; OpforError listing every problem."""
+    node, where = retention_node(behavior)
+    diags = Diagnostics()
+    rules = parse_rules(node, where, behavior, diags)
+    diags.raise_if_errors()
+    return rules
+
+
+_RETAIN = re.compile(r"\s*(?P<name>[^\s>=<]+)\s*>=\s*(?P<value>[0-9]*\.?[0-9]+)\s*(?P<pct>%?)\s*")
+
+
+def parse_retain(text: str) -> tuple[str, float]:
+    """``RULE>=X`` (X a fraction, or a percentage with ``%``) as (rule name, threshold)."""
+    m = _RETAIN.fullmatch(text)
+    if not m:
+        raise OpforError(f"'{text}': write a retention requirement as RULE>=X, e.g. reload-on-forward>=0.95")
+    value = float(m["value"]) / (100 if m["pct"] else 1)
+    if not 0.0 <= value <= 1.0:
+        raise OpforError(f"'{text}': the threshold must be between 0 and 1 (or 0% and 100%)")
+    return m["name"], value
+
+
+def apply_thresholds(rules: list[Rule], thresholds: Mapping[str, float] | None) -> list[Rule]:
+    """Rules with thresholds overridden by name; an unknown name is an OpforError."""
+    if not thresholds:
+        return rules
+    names = [r.name for r in rules]
+    unknown = [n for n in thresholds if n not in names]
+    if unknown:
+        raise OpforError(
+            [
+                Diagnostic(
+                    None,
+                    f"no retention rule '{n}'{did_you_mean(n, names)}; "
+                    f"rules are: {', '.join(names) or '(none)'}",
+                )
+                for n in unknown
+            ]
+        )
+    return [r.with_threshold(thresholds[r.name]) if r.name in thresholds else r for r in rules]
+
+
+def evaluate_rules(rules: list[Rule], trace: Trace) -> list[RuleResult]:
+    """Every rule checked over a trace."""
+    return [rule.evaluate(trace) for rule in rules]
