@@ -1,0 +1,109 @@
+"""The layout a recording opens on: the top-down arena, the plots and state lanes, the event log.
+
+With two sources the arenas stand side by side and each plot overlays both, so the step where
+they diverge shows as the first place their curves or state lanes part.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import rerun.blueprint as rrb
+
+from opfor.arena import ArenaConfig
+
+
+@dataclass(frozen=True)
+class Pane:
+    """One source's subtree in the recording and what it logs."""
+
+    prefix: str
+    title: str
+    has_labels: bool
+    has_action_probs: bool
+
+
+# The view's origin already names the source; the entity path column would repeat it on every row.
+_LOG_COLUMNS = rrb.TextLogColumns(
+    text_log_columns=[
+        rrb.components.TextLogColumn("EntityPath", visible=False),
+        rrb.components.TextLogColumn("LogLevel"),
+        rrb.components.TextLogColumn("Body"),
+    ]
+)
+
+
+def _arena_view(pane: Pane, arena: ArenaConfig) -> rrb.Spatial2DView:
+    margin = arena.size * 0.03
+    bounds = [-margin, arena.size + margin]
+    return rrb.Spatial2DView(
+        origin=pane.prefix,
+        contents=f"{pane.prefix}/arena/**",
+        name=pane.title,
+        background=[24, 24, 28],
+        visual_bounds=rrb.VisualBounds2D(x_range=bounds, y_range=bounds),
+    )
+
+
+def _series(name: str, panes: Sequence[Pane], key: str) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(
+        name=name,
+        contents=[f"{p.prefix}/plots/{key}" for p in panes],
+        plot_legend=rrb.PlotLegend(corner=rrb.Corner2D.LeftTop),
+    )
+
+
+def _side_views(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
+    views: list[rrb.View | rrb.Container] = [
+        _series("return", panes, "return"),
+        rrb.Horizontal(_series("reward", panes, "reward"), _series("rounds in the magazine", panes, "ammo")),
+        rrb.StateTimelineView(
+            name="state and action" if any(p.has_labels for p in panes) else "action",
+            contents=[f"{p.prefix}/behavior/**" for p in panes],
+        ),
+    ]
+    probs = [p for p in panes if p.has_action_probs]
+    if probs:
+        views.append(
+            rrb.Horizontal(
+                *(
+                    rrb.BarChartView(
+                        name=f"{p.title}: action probabilities", origin=f"{p.prefix}/policy/action_probs"
+                    )
+                    for p in probs
+                ),
+                *(
+                    rrb.TimeSeriesView(name=f"{p.title}: probabilities", origin=f"{p.prefix}/policy/probs")
+                    for p in probs
+                ),
+            )
+        )
+    logs = [
+        rrb.TextLogView(name=f"{p.title}: events", origin=f"{p.prefix}/events", columns=_LOG_COLUMNS)
+        for p in panes
+    ]
+    views.append(logs[0] if len(logs) == 1 else rrb.Horizontal(*logs))
+    return views
+
+
+def make_blueprint(panes: Sequence[Pane], arena: ArenaConfig) -> rrb.Blueprint:
+    """One arena on the left and the plots on the right; two arenas side by side above the plots."""
+    arenas = [_arena_view(p, arena) for p in panes]
+    side = _side_views(panes)
+    if len(panes) == 1:
+        shares = [3.0, 2.0, 1.5] + ([1.5] if panes[0].has_action_probs else []) + [2.0]
+        layout = rrb.Horizontal(arenas[0], rrb.Vertical(*side, row_shares=shares), column_shares=[3, 2])
+    else:
+        layout = rrb.Vertical(
+            rrb.Horizontal(*arenas),
+            rrb.Horizontal(rrb.Vertical(*side[:-1]), side[-1], column_shares=[1, 1]),
+            row_shares=[3, 2],
+        )
+    return rrb.Blueprint(
+        layout,
+        rrb.BlueprintPanel(state="collapsed"),
+        rrb.SelectionPanel(state="collapsed"),
+        rrb.TimePanel(state="collapsed", timeline="step"),
+        collapse_panels=False,
+    )
