@@ -87,7 +87,7 @@ class Rule:
         bad = trig & ~ok
         per_bad = np.add.reduceat(bad.astype(np.int64), at)
         triggers, violations = int(per_trig.sum()), int(per_bad.sum())
-        examples = [_step_example(trace, int(i)) for i in np.flatnonzero(bad)[:MAX_VIOLATIONS]]
+        examples = [_step_example(trace, int(i)) for i in _spread(np.flatnonzero(bad), trace)]
         per_episode = [
             None if t == 0 else float((t - b) / t)
             for t, b in zip(per_trig.tolist(), per_bad.tolist(), strict=True)
@@ -138,6 +138,14 @@ class Rule:
             per_episode=per_episode,
             violations=examples,
         )
+
+
+def _spread(rows: np.ndarray, trace: Trace) -> list[int]:
+    # The first violation of as many episodes as possible, then later ones: one bad episode
+    # should not hide that others fail the same way.
+    _, first = np.unique(trace.episode_index[rows], return_index=True)
+    rest = np.setdiff1d(np.arange(len(rows)), first)
+    return sorted(rows[np.concatenate([first, rest])[:MAX_VIOLATIONS]].tolist())
 
 
 def _step_example(trace: Trace, row: int) -> dict:
