@@ -172,13 +172,6 @@ class DatasetSource(Source):
 
     def agent_for(self, episode: int) -> Agent:
         """A replay of recorded episode ``episode``."""
-        if not 0 <= episode < self.num_episodes:
-            raise OpforError(
-                Diagnostic(
-                    Location(str(self.path)),
-                    f"no episode {episode}: the dataset holds episodes 0 to {self.num_episodes - 1}",
-                )
-            )
         self._columns = self.dataset.episode(episode)
         self._replay = ReplayAgent(self._columns, Location(str(self.path)), episode)
         return self._replay
@@ -266,7 +259,16 @@ def episode_plan(
         raise OpforError(
             f"--seed {seed}: {ds.path} was recorded with seed {ds_seed}, and its episodes replay only on it"
         )
-    start = first or 0
+    start = 0 if first is None else first
+    for s in sources:
+        if isinstance(s, DatasetSource) and not 0 <= start <= start + episodes <= s.num_episodes:
+            raise OpforError(
+                Diagnostic(
+                    Location(str(s.path)),
+                    f"--episode {start} --episodes {episodes}: "
+                    f"the dataset holds episodes 0 to {s.num_episodes - 1}",
+                )
+            )
     return [(k, episode_seed(ds_seed, k)) for k in range(start, start + episodes)]
 
 
