@@ -1,0 +1,159 @@
+"""What a dataset holds, for a designer: counts, returns, histograms, state-machine coverage; re-splitting.
+
+Coverage compares the state changes seen between consecutive steps of an episode with the
+transitions the state machine declares, so a designer sees which of their edges the recording
+never exercised (and which situation to add to the arena to exercise them).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from opfor.behavior import Behavior, StateMachine
+from opfor.data.store import META, Dataset, load_dataset, make_split, return_stats, write_json_atomic
+
+
+def declared_transitions(behavior: Behavior) -> list[dict[str, Any]] | None:
+    """A state machine's edges as ``{from, to, when, line}`` (``from: "*"`` for from_any); None otherwise."""
+    if not isinstance(behavior, StateMachine):
+        return None
+    names = behavior.labels
+    rows = [
+        {"from": "*", "to": names[t.target], "when": t.when_text, "line": t.location.line}
+        for t in behavior.from_any
+    ]
+    rows += [
+        {"from": s.name, "to": names[t.target], "when": t.when_text, "line": t.location.line}
+        for s in behavior.states
+        for t in s.transitions
+    ]
+    return rows
+
+
+def _counts(ds: Dataset) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Label x action counts, label -> label change counts, and first labels of episodes."""
+    n_l, n_a = len(ds.label_names), len(ds.action_names)
+    label_action = np.zeros(n_l * n_a, np.int64)
+    changes = np.zeros(n_l * n_l, np.int64)
+    firsts = np.zeros(n_l, np.int64)
+    for shard in ds.shards:
+        lab = np.asarray(shard.label, np.int64)
+        act = np.asarray(shard.actions, np.int64)
+        label_action += np.bincount(lab * n_a + act, minlength=n_l * n_a)
+        # Shards hold whole episodes, so every episode boundary lies inside one shard.
+        same = shard.episode[1:] == shard.episode[:-1]
+        a, b = lab[:-1][same], lab[1:][same]
+        moved = a != b
+        changes += np.bincount(a[moved] * n_l + b[moved], minlength=n_l * n_l)
+        firsts += np.bincount(lab[np.r_[True, ~same]], minlength=n_l)
+    return label_action.reshape(n_l, n_a), changes.reshape(n_l, n_l), firsts
+
+
+def _coverage(declared: list[dict[str, Any]], labels: tuple[str, ...], changes: np.ndarray) -> dict[str, Any]:
+    index = {name: i for i, name in enumerate(labels)}
+    pairs: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    unobservable = []
+    for edge in declared:
+        sources = [s for s in labels if s != edge["to"]] if edge["from"] == "*" else [edge["from"]]
+        if edge["from"] == edge["to"]:
+            unobservable.append(edge)  # a self-loop restarts the state; labels cannot show it
+        for s in sources:
+            if s != edge["to"]:
+                pairs.setdefault((s, edge["to"]), []).append(edge)
+
+    def row(a: str, b: str) -> dict[str, Any]:
+        return {
+            "from": a,
+            "to": b,
+            "count": int(changes[index[a], index[b]]),
+            "declared_by": [
+                {"from": e["from"], "when": e["when"], "line": e["line"]} for e in pairs.get((a, b), [])
+            ],
+        }
+
+    seen = sorted((row(a, b) for a, b in pairs if changes[index[a], index[b]]), key=lambda r: -r["count"])
+    never = [row(a, b) for a, b in pairs if not changes[index[a], index[b]]]
+    undeclared = [
+        row(labels[i], labels[j])
+        for i, j in zip(*np.nonzero(changes), strict=True)
+        if (labels[i], labels[j]) not in pairs
+    ]
+    return {
+        "declared": len(pairs),
+        "seen_count": len(seen),
+        "seen": seen,
+        "never": never,
+        "undeclared": undeclared,
+        "unobservable": unobservable,
+    }
+
+
+def dataset_info(ds: Dataset) -> dict[str, Any]:
+    """Everything ``opfor dataset info`` shows, as a JSON-ready dict."""
+    meta = ds.meta
+    label_action, changes, firsts = _counts(ds)
+    actions = label_action.sum(axis=0)
+    size = sum(f.stat().st_size for f in ds.path.rglob("*") if f.is_file())
+    terminated = sum(1 for s in ds.shards for e in s.episode_rows if e[4])
+    declared = meta["behavior"].get("transitions")
+    test_steps = int(ds.episode_lengths[ds.test_episodes].sum())
+    return {
+        "path": str(ds.path),
+        "sha256": ds.sha256,
+        "behavior": {k: meta["behavior"][k] for k in ("name", "kind", "source", "sha256")},
+        "arena": {
+            "name": meta["arena"]["config"]["name"],
+            "source": meta["arena"]["source"],
+            "episode_steps": meta["recording"]["episode_steps"],
+        },
+        "seed": meta["recording"]["seed"],
+        "versions": meta["versions"],
+        "steps": ds.num_steps,
+        "episodes": ds.num_episodes,
+        "shards": len(ds.shards),
+        "bytes": size,
+        "episode_length": {
+            "mean": float(ds.episode_lengths.mean()),
+            "min": int(ds.episode_lengths.min()),
+            "max": int(ds.episode_lengths.max()),
+        },
+        "terminated": terminated,
+        "truncated": ds.num_episodes - terminated,
+        "returns": return_stats(ds.episode_returns.tolist()),
+        "actions": {name: int(n) for name, n in zip(ds.action_names, actions, strict=True)},
+        "labels": {
+            name: {
+                "steps": int(label_action[i].sum()),
+                "actions": {a: int(n) for a, n in zip(ds.action_names, label_action[i], strict=True) if n},
+                "episode_starts": int(firsts[i]),
+            }
+            for i, name in enumerate(ds.label_names)
+        },
+        "transitions": _coverage(declared, ds.label_names, changes) if declared is not None else None,
+        "split": {
+            "test_fraction": meta["split"]["test_fraction"],
+            "seed": meta["split"]["seed"],
+            "train_episodes": len(ds.train_episodes),
+            "test_episodes": len(ds.test_episodes),
+            "train_steps": ds.num_steps - test_steps,
+            "test_steps": test_steps,
+        },
+        "recording": meta.get("timing"),
+    }
+
+
+def split_dataset(path: str | Path, test_fraction: float, seed: int | None = None) -> dict[str, Any]:
+    """Store a new whole-episode train/test split (seed: the recording's by default); returns it."""
+    ds = load_dataset(path, verify=False)
+    seed = ds.meta["recording"]["seed"] if seed is None else seed
+    split = {
+        "test_fraction": test_fraction,
+        "seed": seed,
+        "test_episodes": make_split(ds.num_episodes, test_fraction, seed),
+    }
+    meta = dict(ds.meta, split=split)
+    write_json_atomic(ds.path / META, meta)
+    return split
