@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import re
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -190,3 +191,48 @@ def test_shipped_rules_are_the_three_of_the_paper(fsm):
     assert rules["reload-on-forward"].expect == "prev(action) == reload"
     assert rules["fire-only-at-enemies"].when == "action == fire"
     assert rules["no-friendly-fire"].kind == "episode"
+
+
+@pytest.fixture(scope="module")
+def random_run(tmp_path_factory) -> Path:
+    """A real run dir: a small, randomly initialised mlp policy for the 40 m arena."""
+    policies = pytest.importorskip("opfor.policies")
+    import torch
+    from gymnasium import spaces
+
+    from opfor.arena import ACTIONS
+
+    base = ArenaConfig()
+    arena = replace(base, size=40.0, soldiers=replace(base.soldiers, count=20), episode_steps=150)
+    cfg = policies.PolicyConfig(kind="mlp", hidden=32, layers=1, head_hidden=16).resolved()
+    torch.manual_seed(0)
+    policy = policies.build_policy(cfg, policies.observation_space(arena), spaces.Discrete(len(ACTIONS)))
+    out = tmp_path_factory.mktemp("runs") / "random-mlp"
+    policies.save_run(out, policy, arena, config={"policy": cfg.to_dict()}, metrics={})
+    return out
+
+
+def test_a_policy_run_dir_is_checked_in_its_own_arena(random_run, fsm_path, tmp_path, capsys):
+    out = tmp_path / "report"
+    status = main(
+        ["retention", str(random_run), "--behavior", str(fsm_path), "--episodes", "2", "--out", str(out)]
+    )
+    data = json.loads((out / "retention.json").read_text())
+    policy = data["sources"][1]
+    assert status == (0 if policy["passed"] else 3)
+    assert (policy["kind"], policy["name"], policy["path"]) == ("policy", "random-mlp", str(random_run))
+    # The run's arena (150-decision episodes), not the default kill-box, for both sources.
+    assert data["arena"]["config"]["episode_steps"] == 150
+    assert all(e["steps"] <= 150 for s in data["sources"] for e in s["episodes"])
+    assert 0.0 <= policy["agreement"]["overall"] <= 1.0
+    # Deterministic: the same seed gives the same trace.
+    a = evaluate_retention(random_run, fsm_path, episodes=2, seed=4)
+    b = evaluate_retention(random_run, fsm_path, episodes=2, seed=4)
+    assert (a.trace.actions == b.trace.actions).all() and a.rates == b.rates
+    # A policy cannot be checked in an arena whose observations have another size.
+    arena = tmp_path / "wide.yaml"
+    arena.write_text("kind: arena\nsensor:\n  rays: 13\n")
+    capsys.readouterr()
+    args = ["retention", str(random_run), "--behavior", str(fsm_path), "--arena", str(arena)]
+    assert main([*args, "--episodes", "1", "--out", str(tmp_path / "r2")]) == 1
+    assert "made for an arena with 11 rays" in capsys.readouterr().err

@@ -210,7 +210,12 @@ ERRORS = [
     ("in_state(retreat)", STEP, 9, "no state 'retreat'"),
     ("prev(forward) == fire", STEP, 5, "'forward' is an action, not a value that changes"),
     ("action == forward &&  kill", STEP, 18, "unexpected '&&': use 'and'"),
-    ("friendly_kill <= 0", EPISODE, 0, "'friendly_kill' is a per-decision value; a per_episode rule reads"),
+    (
+        "friendly_kill <= 0",
+        EPISODE,
+        0,
+        "'friendly_kill' is a per-decision value (did you mean 'friendly_kills'?); a per_episode rule",
+    ),
     ("prev(kills) > 0", EPISODE, 0, "prev() works on decisions: put it inside an aggregate"),
     ("count(kill, miss) > 0", EPISODE, 0, "takes 1 argument, got 2"),
     ("count(action) > 0", EPISODE, 6, "'action' is an action, not a condition"),

@@ -504,8 +504,8 @@ def compile_rule_expr(text: str | bool | float, scope: RuleScope, where: Locatio
         message = exc.message
         if isinstance(scope, EpisodeScope) and (m := _step_name_in(message, scope)):
             message = (
-                f"'{m}' is a per-decision value; a per_episode rule reads episode totals "
-                f"({', '.join(scope.totals)}) or aggregates decisions with "
+                f"'{m}' is a per-decision value{did_you_mean(m, scope.totals)}; a per_episode rule "
+                f"reads episode totals ({', '.join(scope.totals)}) or aggregates decisions with "
                 f"{', '.join(f'{f}(...)' for f in EPISODE_FUNCTIONS)}"
             )
         raise OpforError(

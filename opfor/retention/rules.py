@@ -351,7 +351,10 @@ def _fraction(body: YMap, key: str, where: str, at: Location, diags: Diagnostics
         return None
     v = body[key]
     if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
-        diags.error(body.value_loc(key), f"'{key}' must be a fraction between 0 and 1 (e.g. 0.95), got {v!r}")
+        hint = f"; for {v}% write {v / 100:g}" if isinstance(v, int | float) and 1 < v <= 100 else ""
+        diags.error(
+            body.value_loc(key), f"'{key}' must be a fraction between 0 and 1 (e.g. 0.95), got {v!r}{hint}"
+        )
         return None
     return float(v)
 
