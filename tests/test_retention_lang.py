@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import re
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -398,3 +399,33 @@ def test_trace_shift_never_crosses_episodes():
     assert t.shift(t.actions, -1, -1).tolist() == [-1, -1, ACTIONS.index("reload")]
     assert t.shift(t.actions, 1, -1).tolist() == [-1, ACTIONS.index("forward"), -1]
     assert t.window_count(np.ones(3, bool), -5, 5).tolist() == [1, 2, 2]
+
+
+TREE_LABELS = (
+    "root/engage/fire",
+    "root/patrol/reload",
+    "root/patrol/advance",
+    "root/patrol/back_off",
+    "root/patrol/turn_away",
+    "root/patrol/turn_left",
+    "root/patrol/turn_right",
+    "(default)",
+)
+
+
+def test_every_rule_in_the_documentation_compiles(fsm):
+    from pathlib import Path
+
+    doc = (Path(__file__).resolve().parents[1] / "docs" / "retention.md").read_text()
+    blocks = re.findall(r"```yaml\n(.*?)```", doc, flags=re.S)
+    assert len(blocks) >= 2
+    # Tree examples name the reference tree's paths; parsing needs only a vocabulary and labels.
+    tree = SimpleNamespace(vocabulary=VOCABULARY, labels=TREE_LABELS)
+    for block in blocks:
+        text = block if block.startswith("retention:") else "retention:\n" + block
+        node = load_yaml_text(text, "docs/retention.md")
+        diags = Diagnostics()
+        behavior = tree if "in_state(root/" in block else fsm
+        rules = parse_rules(node["retention"], node.location, behavior, diags)
+        assert not diags.errors, [str(d) for d in diags.errors]
+        assert rules
