@@ -18,7 +18,14 @@ from pathlib import Path
 
 from opfor.errors import Diagnostic, OpforError
 
-COMMAND_MODULES = ("opfor.cli_authoring", "opfor.cli_retention", "opfor.cli_data", "opfor.cli_inspect")
+COMMAND_MODULES = (
+    "opfor.cli_authoring",
+    "opfor.cli_retention",
+    "opfor.cli_data",
+    "opfor.cli_inspect",
+    "opfor.cli_policies",
+    "opfor.cli_refine",
+)
 
 EXIT_OK, EXIT_USER_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 130
 

@@ -1,0 +1,187 @@
+"""Commands over neural policies: ``opfor clone``, ``opfor eval`` and ``opfor export``.
+
+Option defaults and help come from the dataclass fields (:class:`~opfor.clone.CloneConfig`,
+:class:`~opfor.policies.PolicyConfig`), the one place defaults live.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import sys
+import typing
+from pathlib import Path
+
+from opfor.cli_authoring import (
+    add_arena_option,
+    arena_from_args,
+    check_episodes,
+    load_checked_behavior,
+    print_results,
+)
+from opfor.errors import OpforError
+from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, rollout
+
+# PolicyConfig fields that are not size options of the command line (named otherwise there).
+_POLICY_SPECIAL = ("kind", "frames")
+
+
+def add_commands(sub: argparse._SubParsersAction) -> None:
+    """Register clone, eval and export."""
+    from opfor.clone import CloneConfig
+    from opfor.policies import DEFAULT_FRAMES, KINDS, PolicyConfig
+
+    p = sub.add_parser("clone", help="behavior-clone a recorded dataset into an mlp, mlp-fs or gpt2 policy")
+    p.add_argument("dataset", metavar="DATASET", help="a dataset dir made by 'opfor record'")
+    p.add_argument("--policy", choices=KINDS, default="mlp", help="policy kind (default mlp)")
+    p.add_argument("--out", required=True, metavar="RUN", help="run directory to write")
+    defaults = ", ".join(f"{k} {v}" for k, v in DEFAULT_FRAMES.items())
+    p.add_argument("--frames", type=int, default=0, help=f"window length / context (default: {defaults})")
+    _add_fields(p, CloneConfig, "training")
+    _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
+    add_arena_option(p)
+    p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--json", action="store_true", help="print metrics.json's summary as JSON at the end")
+    p.set_defaults(func=cmd_clone)
+
+    p = sub.add_parser(
+        "eval", help="score a run's policy (or a behavior file) in the arena, episode by episode"
+    )
+    p.add_argument("source", metavar="RUN|BEHAVIOR", help="a run dir, or a behavior YAML file")
+    add_arena_option(p)
+    p.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
+    p.add_argument("--seed", type=int, default=0, help="seed; episode k uses episode_seed(seed, k)")
+    p.add_argument(
+        "--stochastic", action="store_true", help="sample the policy's actions instead of the argmax"
+    )
+    p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.set_defaults(func=cmd_eval)
+
+    p = sub.add_parser("export", help="write a run's acting policy (history included) as ONNX")
+    p.add_argument("run", metavar="RUN")
+    p.add_argument("--onnx", required=True, metavar="FILE", help="the .onnx file to write")
+    p.add_argument(
+        "--check-steps",
+        type=int,
+        default=300,
+        help="decisions of a rollout on which onnxruntime must choose torch's actions (0: skip; default 300)",
+    )
+    p.set_defaults(func=cmd_export)
+
+
+def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tuple[str, ...] = ()) -> None:
+    group = parser.add_argument_group(title)
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.name in skip:
+            continue
+        group.add_argument(
+            "--" + f.name.replace("_", "-"),
+            dest=f.name,
+            type=hints[f.name],
+            default=f.default,
+            metavar=f.name.upper(),
+            help=f"{f.metadata['doc']} (default {f.default})",
+        )
+
+
+def _fields(args: argparse.Namespace, cls: type, **extra):
+    names = [f.name for f in dataclasses.fields(cls)]
+    return cls(**{n: getattr(args, n) for n in names if n not in extra}, **extra)
+
+
+def cmd_clone(args: argparse.Namespace) -> int:
+    """Clone a dataset into a run dir and print its accuracies."""
+    from opfor.clone import CloneConfig, clone
+    from opfor.policies import PolicyConfig
+
+    policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
+    config = _fields(args, CloneConfig)
+    arena = arena_from_args(args) if args.arena else None
+    run = clone(
+        args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress
+    )
+    m = run.metrics
+    if args.json:
+        from opfor.cli import print_json
+
+        print_json({k: v for k, v in m.items() if k != "history"})
+    else:
+        print(
+            f"{run.path}: {m['policy']} (frames {m['frames']}, {m['parameters']:,} parameters)  "
+            f"test accuracy {m['test_accuracy']:.2%} on {m['test_steps']:,} steps of {m['test_episodes']} "
+            f"unseen episodes, train {m['train_accuracy']:.2%}, {m['seconds']:.0f} s"
+        )
+    return 0
+
+
+def eval_source(
+    source: str | Path,
+    episodes: int,
+    seed: int = 0,
+    arena_path: str | None = None,
+    deterministic: bool = True,
+) -> tuple[list[EpisodeResult], str]:
+    """Roll out a run's policy or a behavior file; the per-episode results and a title."""
+    from opfor.arena import ArenaConfig, load_arena
+
+    check_episodes(episodes)
+    path = Path(source)
+    agent: Agent
+    if path.is_dir():
+        from opfor.policies import PolicyAgent, arena_differences, check_spaces, load_run
+
+        run = load_run(path)
+        arena = run.arena
+        if arena_path:
+            arena = load_arena(arena_path)
+            check_spaces(
+                arena,
+                run.policy.observation_space.shape[1],
+                int(run.policy.action_space.n),
+                f"policy {path}",
+                arena_path,
+            )
+            if diff := arena_differences(run.arena, arena):
+                print(
+                    f"warning: {path} was made for arena '{run.arena.name}'; evaluating in {arena_path}, "
+                    f"which differs in " + "; ".join(diff[:6]),
+                    file=sys.stderr,
+                )
+        agent = PolicyAgent(run, deterministic=deterministic, seed=seed)
+        title = f"{run.policy_config.kind} policy ({path})"
+    else:
+        behavior = load_checked_behavior(path)
+        arena = load_arena(arena_path) if arena_path else ArenaConfig()
+        agent = BehaviorAgent(behavior)
+        title = f"{behavior.name} ({path})"
+    return rollout(agent, arena, episodes, seed), title
+
+
+def cmd_eval(args: argparse.Namespace) -> int:
+    """Score a run or a behavior and print the per-episode table and the Table-2 summary."""
+    results, title = eval_source(args.source, args.episodes, args.seed, args.arena, not args.stochastic)
+    print_results(results, title, as_json=args.json)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    """Export a run to ONNX and check onnxruntime against torch on a rollout."""
+    from opfor.export import check_export, export_onnx
+    from opfor.policies import load_run
+
+    if args.check_steps < 0:
+        raise OpforError(f"--check-steps must be at least 0, got {args.check_steps}")
+    run = load_run(args.run)
+    path = export_onnx(run, args.onnx)
+    frames, obs_dim = run.policy.observation_space.shape
+    print(f"{path}: input 'window' float32 (batch, {frames}, {obs_dim}); outputs 'action', 'probs', 'value'")
+    if args.check_steps:
+        agree, total = check_export(run, path, args.check_steps)
+        print(f"onnxruntime chose torch's action at {agree} of {total} decisions of a rollout")
+        if agree != total:
+            raise OpforError(
+                f"{path}: onnxruntime disagrees with torch at {total - agree} of {total} decisions"
+            )
+    return 0

@@ -1,0 +1,542 @@
+"""Behavior cloning (the paper's eq. 17): a recorded dataset into an mlp, mlp-fs or gpt2 policy run dir.
+
+Training reads the dataset's train episodes straight from its memory-mapped shards: each batch
+draws row indices and gathers their windows (:func:`opfor.policies.gather_windows`, the same
+padding rule the policy acts with), so the observations are never copied into memory whole.
+
+- **Labels.** The MLP kinds predict the action of a window's last step. GPT-2 is trained the way
+  sequence models are: each window predicts the action at *every* position (position t from
+  steps 0..t under causal attention), each step labelled once per epoch. Windows start on a
+  stride-``frames`` grid with a random phase per episode and epoch; padding slots carry no label.
+- **Value head.** Fitted by MSE to the discounted return-to-go of the recorded rewards
+  (``gamma``), weighted by ``value_coef``, so PPO starts from a critic that knows the task.
+  Returns are cut at an episode's end (truncated episodes are not bootstrapped).
+- **Accuracy** is always measured the way the policy acts: the window ending at each step, the
+  prediction of its last position. ``test_accuracy`` covers every step of the held-out test
+  episodes (the paper's Table 4); ``train_accuracy`` a seeded sample of as many train steps.
+- Per-epoch checkpoints (``RUN/checkpoint.pt``) make an interrupted clone resumable; TensorBoard
+  logs go to ``RUN/tb``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numba import njit
+from torch.nn import functional as F
+
+from opfor.arena import ArenaConfig
+from opfor.errors import OpforError
+from opfor.policies import (
+    OpforPolicy,
+    PolicyConfig,
+    Run,
+    arena_differences,
+    build_policy,
+    check_spaces,
+    gather_windows,
+    save_run,
+    window_rows,
+)
+from opfor.typedconfig import field
+
+CHECKPOINT = "checkpoint.pt"
+
+
+@dataclass(frozen=True)
+class CloneConfig:
+    """Training settings of ``opfor clone`` (the policy's shape is a PolicyConfig)."""
+
+    epochs: int = field(10, "passes over the train episodes", min=1)
+    batch_size: int = field(512, "labelled steps per batch (gpt2: batch_size // frames windows)", min=1)
+    lr: float = field(1e-3, "peak learning rate (Adam; linear warm-up, then cosine decay to 0)", min=0.0)
+    warmup: float = field(
+        0.02, "fraction of all batches spent warming the learning rate up", min=0.0, max=1.0
+    )
+    gamma: float = field(0.99, "discount of the returns the value head is fitted to", min=0.0, max=1.0)
+    value_coef: float = field(0.5, "weight of the value loss beside the cross-entropy", min=0.0)
+    seed: int = field(0, "seeds the initial weights and the order of the batches")
+    eval_batch_size: int = field(2048, "windows per forward pass when measuring accuracy", min=1)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict."""
+        return dataclasses.asdict(self)
+
+
+@njit(cache=True)
+def _returns_to_go(rewards, first, gamma):  # pragma: no cover - compiled
+    out = np.empty(len(rewards), np.float32)
+    acc = 0.0
+    for i in range(len(rewards) - 1, -1, -1):
+        acc = rewards[i] + (gamma * acc if i + 1 < len(rewards) and first[i + 1] == first[i] else 0.0)
+        out[i] = acc
+    return out
+
+
+class WindowSource:
+    """A dataset's steps as windows, labels and returns, gathered per batch by global row index.
+
+    Only per-step scalars live in memory (actions, returns, episode starts, labels: ~20 bytes a
+    step); observations are read from the shards' memory maps.
+    """
+
+    def __init__(self, dataset, frames: int, gamma: float):
+        self.dataset = dataset
+        self.frames = frames
+        self.offsets = dataset.offsets
+        n = dataset.num_steps
+        self.first = np.empty(n, np.int64)
+        for ref in dataset.episodes:
+            lo = self.offsets[ref.shard]
+            self.first[lo + ref.start : lo + ref.stop] = lo + ref.start
+        self.actions = dataset.column("actions").astype(np.int64)
+        self.labels = dataset.column("label").astype(np.int64)
+        self.returns = _returns_to_go(dataset.column("rewards").astype(np.float64), self.first, gamma)
+
+    def rows(self, episodes: np.ndarray) -> np.ndarray:
+        """Global rows of every step of these episodes."""
+        return self.dataset.episode_rows(episodes)
+
+    def windows(self, rows: np.ndarray) -> np.ndarray:
+        """The windows ``(B, frames, D)`` ending at global ``rows``."""
+        rows = np.asarray(rows, np.int64)
+        out = np.empty((len(rows), self.frames, self.dataset.observation_space.shape[0]), np.float32)
+        which = np.searchsorted(self.offsets, rows, side="right") - 1
+        for s in np.unique(which):
+            sel = which == s
+            lo = self.offsets[s]
+            out[sel] = gather_windows(
+                self.dataset.shards[s].obs, rows[sel] - lo, self.first[rows[sel]] - lo, self.frames
+            )
+        return out
+
+
+@dataclass
+class Batch:
+    """One training batch: windows and, per position, label, return and whether it is trained on."""
+
+    windows: torch.Tensor  # (B, T_in, D)
+    actions: torch.Tensor  # (B, T)
+    returns: torch.Tensor  # (B, T)
+    mask: torch.Tensor  # (B, T) bool
+
+    @property
+    def samples(self) -> int:
+        """Labelled steps in the batch."""
+        return int(self.mask.sum())
+
+
+def epoch_batches(
+    source: WindowSource, train_rows: np.ndarray, sequence: bool, batch_size: int, rng: np.random.Generator
+) -> Iterator[Batch]:
+    """One epoch's batches over ``train_rows``, every step labelled once, in a seeded random order."""
+    n = source.frames
+    if not sequence:
+        order = rng.permutation(train_rows)
+        for i in range(0, len(order), batch_size):
+            rows = order[i : i + batch_size]
+            yield Batch(
+                torch.from_numpy(source.windows(rows)),
+                torch.from_numpy(source.actions[rows][:, None]),
+                torch.from_numpy(source.returns[rows][:, None]),
+                torch.ones(len(rows), 1, dtype=torch.bool),
+            )
+        return
+    # Per episode a random phase p puts window ends at the steps s with (s + p) % n == n - 1, plus
+    # the episode's last step; the window ending at s labels the steps after the previous grid
+    # end, s - (s + p) % n - 1, so every step is labelled exactly once.
+    first = source.first[train_rows]
+    starts = np.flatnonzero(np.r_[True, first[1:] != first[:-1]])
+    lengths = np.diff(np.r_[starts, len(train_rows)])
+    phase = np.repeat(rng.integers(0, n, size=len(starts)), lengths)
+    offset = (train_rows - first + phase) % n
+    is_end = (offset == n - 1) | np.r_[first[1:] != first[:-1], True]
+    ends = train_rows[is_end]
+    prev_end = np.maximum(ends - offset[is_end] - 1, first[is_end] - 1)
+    order = rng.permutation(len(ends))
+    per_batch = max(1, batch_size // n)
+    for i in range(0, len(order), per_batch):
+        sel = order[i : i + per_batch]
+        rows, before = ends[sel], prev_end[sel]
+        idx, valid = window_rows(rows, source.first[rows], n)
+        mask = valid & (idx > before[:, None])
+        yield Batch(
+            torch.from_numpy(source.windows(rows)),
+            torch.from_numpy(source.actions[idx]),
+            torch.from_numpy(source.returns[idx]),
+            torch.from_numpy(mask),
+        )
+
+
+def batch_loss(
+    policy: OpforPolicy, batch: Batch, value_coef: float
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions)."""
+    logits, values = policy.sequence_outputs(batch.windows)
+    m = batch.mask
+    logits, values, actions, returns = logits[m], values[m], batch.actions[m], batch.returns[m]
+    ce = F.cross_entropy(logits, actions)
+    vf = F.mse_loss(values, returns)
+    correct = (logits.argmax(-1) == actions).sum()
+    return ce + value_coef * vf, ce, vf, correct
+
+
+@torch.inference_mode()
+def predict_actions(policy: OpforPolicy, source: WindowSource, rows: np.ndarray, batch: int) -> np.ndarray:
+    """The policy's most probable action at each of ``rows``, from the window ending there."""
+    was_training = policy.training
+    policy.set_training_mode(False)
+    out = np.empty(len(rows), np.int64)
+    for i in range(0, len(rows), batch):
+        r = rows[i : i + batch]
+        logits, _ = policy.logits_and_values(torch.from_numpy(source.windows(r)))
+        out[i : i + len(r)] = logits.argmax(-1).numpy()
+    policy.set_training_mode(was_training)
+    return out
+
+
+def accuracy_report(
+    policy: OpforPolicy, source: WindowSource, rows: np.ndarray, batch: int, label_names, action_names
+) -> dict[str, Any]:
+    """Accuracy over ``rows`` as the policy acts, overall and per behavior label and per action."""
+    pred = predict_actions(policy, source, rows, batch)
+    hit = pred == source.actions[rows]
+
+    def by(keys: np.ndarray, names) -> dict[str, dict[str, float]]:
+        return {
+            str(names[k]): {"accuracy": float(hit[keys == k].mean()), "steps": int((keys == k).sum())}
+            for k in np.unique(keys)
+        }
+
+    return {
+        "accuracy": float(hit.mean()),
+        "by_label": by(source.labels[rows], label_names),
+        "by_action": by(source.actions[rows], action_names),
+    }
+
+
+def check_dataset(dataset, arena: ArenaConfig | None = None) -> None:
+    """Refuse a dataset whose spaces do not fit its arena, or that was recorded in another arena."""
+    obs = dataset.observation_space
+    if len(obs.shape) != 1:
+        raise OpforError(f"{dataset.path}: observations of shape {obs.shape} are not flat vectors")
+    check_spaces(dataset.arena, obs.shape[0], int(dataset.action_space.n), "the dataset", str(dataset.path))
+    if arena is not None and (diff := arena_differences(dataset.arena, arena)):
+        raise OpforError(
+            f"{dataset.path}: the dataset was recorded in arena '{dataset.arena.name}', not the one "
+            f"asked for ('{arena.name}'); they differ in " + "; ".join(diff[:6]),
+            hint="clone in the arena the data was recorded in, or record the behavior in the new arena",
+        )
+
+
+def _lr_factor(step: int, total: int, warmup: int) -> float:
+    if step < warmup:
+        return (step + 1) / warmup
+    return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
+
+
+def _identity(policy_cfg: PolicyConfig, cfg: CloneConfig, dataset) -> dict[str, Any]:
+    return {"policy": policy_cfg.to_dict(), "training": cfg.to_dict(), "dataset_sha256": dataset.sha256}
+
+
+EpochHook = Callable[[dict[str, Any]], None]
+
+
+def clone(
+    dataset,
+    out: str | Path,
+    policy: PolicyConfig | str = "mlp",
+    config: CloneConfig | None = None,
+    *,
+    arena: ArenaConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    on_epoch: EpochHook | None = None,
+) -> Run:
+    """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``."""
+    from opfor.data import load_dataset
+
+    if isinstance(dataset, str | Path):
+        dataset = load_dataset(dataset)
+    policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
+    cfg = config or CloneConfig()
+    check_dataset(dataset, arena)
+    if len(dataset.test_episodes) == 0 or len(dataset.train_episodes) == 0:
+        raise OpforError(
+            f"{dataset.path}: cloning needs train and test episodes; this dataset has "
+            f"{len(dataset.train_episodes)} train and {len(dataset.test_episodes)} test episodes",
+            hint="record it with a --test-fraction above 0 and at least two episodes",
+        )
+    out = Path(out)
+    identity = _identity(policy_cfg, cfg, dataset)
+    checkpoint = _open_out(out, identity, resume)
+
+    torch.manual_seed(cfg.seed)
+    net = build_policy(policy_cfg, dataset.observation_space, dataset.action_space, cfg.lr)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    source = WindowSource(dataset, policy_cfg.frames, cfg.gamma)
+    train_rows = source.rows(dataset.train_episodes)
+    test_rows = source.rows(dataset.test_episodes)
+    sequence = policy_cfg.kind == "gpt2"
+    per_epoch = _batches_per_epoch(source, train_rows, sequence, cfg)
+    total, warmup = per_epoch * cfg.epochs, max(1, round(cfg.warmup * per_epoch * cfg.epochs))
+    scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, total, warmup))
+    history: list[dict[str, Any]] = []
+    start_epoch, seconds = 0, 0.0
+    if checkpoint is not None:
+        net.load_state_dict(checkpoint["model"])
+        optimizer.load_state_dict(checkpoint["optimizer"])
+        scheduler.load_state_dict(checkpoint["scheduler"])
+        history, start_epoch, seconds = checkpoint["history"], checkpoint["epoch"], checkpoint["seconds"]
+
+    from torch.utils.tensorboard import SummaryWriter
+
+    writer = SummaryWriter(str(out / "tb"))
+    bar = _Progress(progress)
+    try:
+        for epoch in range(start_epoch, cfg.epochs):
+            t0 = time.perf_counter()
+            rng = np.random.default_rng([cfg.seed, epoch])
+            stats = train_epoch(
+                net,
+                optimizer,
+                scheduler,
+                epoch_batches(source, train_rows, sequence, cfg.batch_size, rng),
+                cfg.value_coef,
+                on_batch=bar.batch_hook(f"epoch {epoch + 1}/{cfg.epochs}", per_epoch),
+                writer=writer,
+                global_step=epoch * per_epoch,
+            )
+            train_seconds = time.perf_counter() - t0
+            test_acc = float(
+                (
+                    predict_actions(net, source, test_rows, cfg.eval_batch_size) == source.actions[test_rows]
+                ).mean()
+            )
+            seconds += time.perf_counter() - t0
+            row = {
+                "epoch": epoch + 1,
+                **stats,
+                "test_accuracy": test_acc,
+                "train_seconds": train_seconds,
+                "seconds": time.perf_counter() - t0,
+            }
+            history.append(row)
+            writer.add_scalar("test/accuracy", test_acc, epoch + 1)
+            writer.add_scalar("train/epoch_accuracy", stats["train_accuracy"], epoch + 1)
+            writer.flush()
+            bar.epoch_done(row)
+            if on_epoch is not None:
+                on_epoch(row)
+            _save_checkpoint(
+                out,
+                {
+                    "identity": identity,
+                    "epoch": epoch + 1,
+                    "seconds": seconds,
+                    "history": history,
+                    "model": net.state_dict(),
+                    "optimizer": optimizer.state_dict(),
+                    "scheduler": scheduler.state_dict(),
+                },
+            )
+    finally:
+        bar.close()
+        writer.close()
+
+    rng = np.random.default_rng([cfg.seed, 0x7E57])
+    train_sample = np.sort(rng.choice(train_rows, size=min(len(test_rows), len(train_rows)), replace=False))
+    names = (dataset.label_names, dataset.action_names)
+    test = accuracy_report(net, source, test_rows, cfg.eval_batch_size, *names)
+    train = accuracy_report(net, source, train_sample, cfg.eval_batch_size, *names)
+    metrics = {
+        "policy": policy_cfg.kind,
+        "test_accuracy": test["accuracy"],
+        "train_accuracy": train["accuracy"],
+        "epochs": cfg.epochs,
+        "samples": int(len(train_rows) * cfg.epochs),
+        "seconds": seconds,
+        "seconds_per_epoch": float(np.mean([h["train_seconds"] for h in history])),
+        "dataset_sha256": dataset.sha256,
+        "dataset": str(dataset.path),
+        "frames": policy_cfg.frames,
+        "parameters": int(sum(p.numel() for p in net.parameters())),
+        "train_steps": len(train_rows),
+        "test_steps": len(test_rows),
+        "test_episodes": len(dataset.test_episodes),
+        "test_accuracy_by_label": test["by_label"],
+        "test_accuracy_by_action": test["by_action"],
+        "history": history,
+    }
+    run = save_run(
+        out,
+        net,
+        dataset.arena,
+        config=identity,
+        metrics=metrics,
+        provenance={
+            "made_by": "opfor clone",
+            "dataset": {
+                "path": str(dataset.path),
+                "sha256": dataset.sha256,
+                "behavior": dataset.meta.get("behavior"),
+                "recording": dataset.meta.get("recording"),
+            },
+            "seed": cfg.seed,
+        },
+    )
+    (out / CHECKPOINT).unlink(missing_ok=True)
+    return run
+
+
+def _batches_per_epoch(source: WindowSource, train_rows: np.ndarray, sequence: bool, cfg: CloneConfig) -> int:
+    if not sequence:
+        return math.ceil(len(train_rows) / cfg.batch_size)
+    # Grid windows per epoch: about steps / frames, plus one per episode for its tail.
+    episodes = int(np.sum(np.r_[True, source.first[train_rows][1:] != source.first[train_rows][:-1]]))
+    return math.ceil((len(train_rows) / source.frames + episodes) / max(1, cfg.batch_size // source.frames))
+
+
+def train_epoch(
+    policy: OpforPolicy,
+    optimizer: torch.optim.Optimizer,
+    scheduler,
+    batches,
+    value_coef: float,
+    *,
+    on_batch: Callable[[int, float, float], None] | None = None,
+    writer=None,
+    global_step: int = 0,
+) -> dict[str, float]:
+    """One pass of gradient steps over ``batches``; mean losses and running accuracy of the epoch."""
+    policy.set_training_mode(True)
+    n = correct = 0
+    ce_sum = vf_sum = 0.0
+    step = global_step
+    for batch in batches:
+        loss, ce, vf, hits = batch_loss(policy, batch, value_coef)
+        optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        optimizer.step()
+        scheduler.step()
+        k = batch.samples
+        n += k
+        correct += int(hits)
+        ce_sum += ce.item() * k
+        vf_sum += vf.item() * k
+        step += 1
+        if writer is not None and step % 50 == 0:
+            writer.add_scalar("train/loss", ce.item(), step)
+            writer.add_scalar("train/value_loss", vf.item(), step)
+            writer.add_scalar("train/lr", scheduler.get_last_lr()[0], step)
+        if on_batch is not None:
+            on_batch(k, ce.item(), int(hits) / max(1, k))
+    policy.set_training_mode(False)
+    return {
+        "train_loss": ce_sum / max(1, n),
+        "value_loss": vf_sum / max(1, n),
+        "train_accuracy": correct / max(1, n),
+        "samples": n,
+    }
+
+
+def _open_out(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, Any] | None:
+    """Check the run dir may be written; the checkpoint to resume from, if any."""
+    if (out / "run.json").exists():
+        raise OpforError(
+            f"{out}: already holds a finished run", hint="choose another --out, or delete the directory"
+        )
+    ckpt = out / CHECKPOINT
+    if ckpt.exists() and not resume:
+        raise OpforError(
+            f"{out}: holds an unfinished clone", hint="add --resume to continue it, or choose another --out"
+        )
+    if out.exists() and not ckpt.exists() and any(p.name != "tb" for p in out.iterdir()):
+        raise OpforError(f"{out}: exists and is not a run directory", hint="choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    if not ckpt.exists():
+        return None
+    try:
+        state = torch.load(ckpt, weights_only=True)
+    except Exception as exc:
+        raise OpforError(f"{ckpt}: cannot read the checkpoint: {exc}") from None
+    if state.get("identity") != identity:
+        raise OpforError(
+            f"{ckpt}: the unfinished clone used other settings or another dataset",
+            hint="resume with the same dataset and options, or choose another --out",
+        )
+    return state
+
+
+def _save_checkpoint(out: Path, state: dict[str, Any]) -> None:
+    tmp = out / (CHECKPOINT + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, out / CHECKPOINT)
+
+
+class _Progress:
+    """A rich progress bar over an epoch's batches, and one printed line per finished epoch."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self.progress = None
+        if enabled:
+            from rich.progress import (
+                BarColumn,
+                MofNCompleteColumn,
+                Progress,
+                TextColumn,
+                TimeElapsedColumn,
+                TimeRemainingColumn,
+            )
+
+            self.progress = Progress(
+                TextColumn("{task.description}"),
+                BarColumn(),
+                MofNCompleteColumn(),
+                TextColumn("loss {task.fields[loss]:.4f}  acc {task.fields[acc]:.2%}"),
+                TimeElapsedColumn(),
+                TimeRemainingColumn(),
+            )
+            self.progress.start()
+        self.task = None
+
+    def batch_hook(self, description: str, total: int) -> Callable[[int, float, float], None] | None:
+        """The per-batch callback for one epoch (None when disabled)."""
+        if self.progress is None:
+            return None
+        if self.task is not None:
+            self.progress.remove_task(self.task)
+        self.task = self.progress.add_task(description, total=total, loss=0.0, acc=0.0)
+        ema = {"loss": None, "acc": None}
+
+        def hook(samples: int, loss: float, acc: float) -> None:
+            for key, v in (("loss", loss), ("acc", acc)):
+                ema[key] = v if ema[key] is None else 0.98 * ema[key] + 0.02 * v
+            self.progress.update(self.task, advance=1, loss=ema["loss"], acc=ema["acc"])
+
+        return hook
+
+    def epoch_done(self, row: dict[str, Any]) -> None:
+        """Print the epoch's line above the bar."""
+        if self.progress is None:
+            return
+        self.progress.console.print(
+            f"epoch {row['epoch']:>3}  loss {row['train_loss']:.4f}  value loss {row['value_loss']:.3f}  "
+            f"train acc {row['train_accuracy']:.2%}  test acc {row['test_accuracy']:.2%}  "
+            f"({row['seconds']:.1f} s)"
+        )
+
+    def close(self) -> None:
+        """Stop the bar."""
+        if self.progress is not None:
+            self.progress.stop()

@@ -1,0 +1,140 @@
+"""The acting policy of a run as ONNX, the format game engines load (Unity Sentis, Unreal NNE, onnxruntime).
+
+The graph is the whole decision, history included, so an engine needs no opfor code but the
+window rule:
+
+- input ``window``: float32 ``(batch, frames, obs_dim)``, the last ``frames`` observations of
+  the episode, oldest first, the current one last; slots before the episode's first observation
+  are zeros (:mod:`opfor.policies.history`). The engine keeps this buffer: zero it at an episode's
+  start, then each decision shift it up one row and write the new observation into the last.
+- outputs ``action`` int64 ``(batch,)`` (the most probable action, index into the arena's
+  actions), ``probs`` float32 ``(batch, actions)`` and ``value`` float32 ``(batch,)``.
+
+The file's metadata (``opfor.*`` keys) records frames, obs_dim, the action names and the rule.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import json
+import logging
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from opfor.arena import ACTIONS
+from opfor.errors import OpforError
+from opfor.policies import OpforPolicy, Run, load_run
+from opfor.policies.run import WINDOW_DOC
+
+OPSET = 18
+
+
+class ActingPolicy(nn.Module):
+    """What a game runs each decision: window in; action, probabilities and value out."""
+
+    def __init__(self, policy: OpforPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, window: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Greedy action, action probabilities and value of each window."""
+        logits, value = self.policy.logits_and_values(window)
+        probs = torch.softmax(logits, dim=-1)
+        return probs.argmax(dim=-1), probs, value
+
+
+def export_onnx(run: Run | str | Path, path: str | Path) -> Path:
+    """Write the run's acting policy to ``path`` as ONNX (see the module docstring for its interface)."""
+    import onnx
+
+    if not isinstance(run, Run):
+        run = load_run(run)
+    path = Path(path)
+    if path.is_dir():
+        raise OpforError(f"{path}: is a directory; give the .onnx file to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    module = ActingPolicy(run.policy).eval()
+    frames, obs_dim = run.policy.observation_space.shape
+    example = torch.zeros(2, frames, obs_dim)
+    tmp = path.with_name(path.name + ".tmp")
+    # The dynamo exporter: the TorchScript one has no ONNX form of the ops transformers' causal mask uses.
+    with torch.no_grad(), _quiet_exporter():
+        program = torch.onnx.export(
+            module,
+            (example,),
+            input_names=["window"],
+            output_names=["action", "probs", "value"],
+            dynamic_shapes=({0: torch.export.Dim("batch")},),
+            opset_version=OPSET,
+            dynamo=True,
+            verbose=False,
+        )
+    program.save(str(tmp))
+    model = onnx.load(str(tmp))
+    meta = {
+        "opfor.frames": str(frames),
+        "opfor.obs_dim": str(obs_dim),
+        "opfor.actions": json.dumps(list(ACTIONS)),
+        "opfor.window": WINDOW_DOC,
+        "opfor.policy": json.dumps(run.policy_config.to_dict()),
+    }
+    for key, value in meta.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp))
+    os.replace(tmp, path)
+    return path
+
+
+@contextlib.contextmanager
+def _quiet_exporter():
+    """Silence the exporter's progress lines and its warnings about optional torchvision ops."""
+    loggers = [logging.getLogger(name) for name in ("torch.onnx", "torch._dynamo", "torch.export")]
+    levels = [lg.level for lg in loggers]
+    for lg in loggers:
+        lg.setLevel(logging.ERROR)
+    try:
+        with warnings.catch_warnings(), contextlib.redirect_stdout(io.StringIO()):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels, strict=True):
+            lg.setLevel(level)
+
+
+def onnx_actions(path: str | Path, windows: np.ndarray) -> np.ndarray:
+    """Run an exported policy with onnxruntime on windows ``(B, frames, obs_dim)``; its actions."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    return session.run(["action"], {"window": np.ascontiguousarray(windows, dtype=np.float32)})[0]
+
+
+def check_export(run: Run, path: str | Path, steps: int, seed: int = 0) -> tuple[int, int]:
+    """Decisions of a ``steps``-long rollout (torch acting) at which onnxruntime picks torch's action."""
+    from opfor.arena import KillBoxEnv, episode_seed
+    from opfor.policies import HistoryWrapper
+
+    env = HistoryWrapper(KillBoxEnv(config=run.arena), run.frames)
+    windows, actions = [], []
+    k = 0
+    window, _ = env.reset(seed=episode_seed(seed, k))
+    with torch.inference_mode():
+        while len(windows) < steps:
+            logits, _ = run.policy.logits_and_values(torch.from_numpy(window)[None])
+            action = int(logits.argmax(-1)[0])
+            windows.append(window)
+            actions.append(action)
+            window, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                k += 1
+                window, _ = env.reset(seed=episode_seed(seed, k))
+    got = onnx_actions(path, np.stack(windows))
+    return int((got == np.array(actions)).sum()), len(actions)

@@ -1,0 +1,50 @@
+"""A run's policy as an :class:`opfor.evaluate.Agent`, acting on the same window it was trained on."""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from opfor.policies.history import History
+from opfor.policies.run import Run
+
+
+class PolicyAgent:
+    """Drives a run's policy one decision at a time through a :class:`~opfor.policies.history.History`.
+
+    ``deterministic`` takes the most probable action; otherwise actions are sampled from the
+    policy's distribution with a generator seeded by ``seed``. ``last_action_probs`` holds the
+    distribution of the last ``act`` (for inspection) and ``last_value`` its value estimate.
+    """
+
+    def __init__(self, run: Run, deterministic: bool = True, seed: int = 0):
+        self.run = run
+        self.policy = run.policy
+        self.deterministic = deterministic
+        self.rng = np.random.default_rng(seed)
+        self.history = History(run.frames, self.policy.observation_space.shape[1])
+        self._started = False
+        self.last_action_probs = np.zeros(int(self.policy.action_space.n))
+        self.last_value = 0.0
+
+    def reset(self) -> None:
+        """Start an episode: the next observation is its first."""
+        self._started = False
+
+    def window(self, obs: np.ndarray) -> np.ndarray:
+        """Take in this decision's observation and return the window the policy sees."""
+        if self._started:
+            return self.history.push(obs)
+        self._started = True
+        return self.history.reset(obs)
+
+    @torch.inference_mode()
+    def act(self, obs: np.ndarray, percepts: list[float] | None = None) -> int:
+        """The policy's action for this observation (and the ones before it in the episode)."""
+        logits, value = self.policy.logits_and_values(torch.from_numpy(self.window(obs))[None])
+        probs = torch.softmax(logits[0], -1).numpy().astype(np.float64)
+        self.last_action_probs = probs
+        self.last_value = float(value[0])
+        if self.deterministic:
+            return int(np.argmax(probs))
+        return int(self.rng.choice(len(probs), p=probs / probs.sum()))
