@@ -81,7 +81,8 @@ def cmd_record(args: argparse.Namespace) -> int:
     m = ds.meta
     timing = m.get("timing", {})
     print(
-        f"{out}: {ds.num_steps} steps, {ds.num_episodes} episodes in {len(ds.shards)} shards; "
+        f"{out}: {ds.num_steps} steps, {ds.num_episodes} episodes in {len(ds.shards)} "
+        f"shard{'s' if len(ds.shards) > 1 else ''}; "
         f"mean return {m['returns']['mean']:.2f}; "
         f"{len(ds.train_episodes)} train / {len(ds.test_episodes)} test episodes"
     )

@@ -200,4 +200,4 @@ def test_record_prints_progress_and_summary(tmp_path, arena, capsys):
     assert main(["record", FSM, "--out", str(tmp_path / "ds"), "--arena", arena, "--steps", "1500"]) == 0
     out, err = capsys.readouterr()
     assert "recording killbox" in err and "steps/s" in err and "ETA" in err
-    assert "1500 steps, 10 episodes in 1 shards" in out and "9 train / 1 test episodes" in out
+    assert "1500 steps, 10 episodes in 1 shard;" in out and "9 train / 1 test episodes" in out

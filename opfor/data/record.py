@@ -102,8 +102,14 @@ class ShardRecorder:
             for c in COLUMNS
         }
 
-    def record(self, index: int, on_episode: Callable[[int], None] | None = None) -> dict[str, Any]:
-        """Roll out shard ``index``'s episodes and write it atomically; its ``meta.json`` entry."""
+    def record(
+        self, index: int, on_episode: Callable[[int], None] | None = None, budget: int | None = None
+    ) -> dict[str, Any]:
+        """Roll out shard ``index``'s episodes and write it atomically; its ``meta.json`` entry.
+
+        With a ``budget`` (the steps the dataset still lacks) the shard ends after the episode
+        that reaches it: the dataset's last shard, recorded no longer than needed.
+        """
         plan, env, behavior, b = self.plan, self.env, self.behavior, self.buf
         obs_b, act_b, rew_b, lab_b, ev_b = b["obs"], b["actions"], b["rewards"], b["label"], b["events"]
         read, act, step, reset = env.percept_reader.read, behavior.act, env.step, env.reset
@@ -139,6 +145,8 @@ class ShardRecorder:
             episodes.append([k, start, i, ret, bool(terminated)])
             if on_episode is not None:
                 on_episode(i - start)
+            if budget is not None and i >= budget:
+                break
         cols = {c.name: b[c.name][: (i if c.per == "step" else len(episodes))] for c in COLUMNS}
         return write_shard(Path(plan.shards_dir), index, first, cols, episodes)
 
@@ -164,10 +172,10 @@ def _exit_with_parent(parent: int) -> None:
     os._exit(3)
 
 
-def _worker_record(index: int) -> dict[str, Any]:
+def _worker_record(index: int, budget: int | None) -> dict[str, Any]:
     if "recorder" not in _WORKER:
         _WORKER["recorder"] = ShardRecorder(_WORKER["plan"])
-    return _WORKER["recorder"].record(index, _WORKER["progress"].put)
+    return _WORKER["recorder"].record(index, _WORKER["progress"].put, budget)
 
 
 # -- planning --------------------------------------------------------------------------------------
@@ -182,6 +190,13 @@ def shards_needed(done: dict[int, dict[str, Any]], shard_cap: int, steps: int) -
         total += done[i]["steps"] if i in done else shard_cap
         i += 1
     return i
+
+
+def _budget(done: dict[int, dict[str, Any]], index: int, steps: int) -> int | None:
+    """The steps shard ``index`` may need to hold, when every shard before it is done; else None."""
+    if any(j not in done for j in range(index)):
+        return None
+    return steps - sum(done[j]["steps"] for j in range(index))
 
 
 def _check_args(steps: int, episode_steps: int | None, workers: int, test_fraction: float) -> None:
@@ -427,7 +442,7 @@ def _record_inline(plan: RecordingPlan, done: dict, steps: int, bar: _Progress) 
     while missing := [i for i in range(shards_needed(done, cap, steps)) if i not in done]:
         recorder = recorder or ShardRecorder(plan)
         for i in missing:
-            done[i] = recorder.record(i, bar.advance)
+            done[i] = recorder.record(i, bar.advance, _budget(done, i, steps))
             recorded.append(i)
     return recorded
 
@@ -443,10 +458,14 @@ def _record_parallel(plan: RecordingPlan, done: dict, steps: int, workers: int, 
     )
     try:
         while True:
+            # At most one shard per worker is handed out, so that a shard is given its budget
+            # (and the last one ends on time) whenever the shards before it are done.
             running = set(inflight.values())
             for i in range(shards_needed(done, cap, steps)):
+                if len(inflight) >= workers:
+                    break
                 if i not in done and i not in running:
-                    inflight[pool.submit(_worker_record, i)] = i
+                    inflight[pool.submit(_worker_record, i, _budget(done, i, steps))] = i
             if not inflight:
                 return recorded
             finished, _ = wait(inflight, timeout=0.2, return_when=FIRST_COMPLETED)
