@@ -89,27 +89,32 @@ def rush_path(tmp_path) -> Path:
     return p
 
 
-def read_rrd(path: Path) -> dict[str, list[dict]]:
-    """Every row of the recording per entity path, through rerun's RrdReader: {column: value, 'step': n}."""
+def read_rrd(path: Path) -> tuple[dict[str, list[dict]], dict[str, dict]]:
+    """The recording through rerun's RrdReader: per entity, its rows on the step timeline in order
+    (``{"step": n, column: value}``) and its static components (``{column: value}``)."""
     reader = rr.chunk.RrdReader(path)
     assert reader.blueprints(), "the recording carries no blueprint"
     rows: dict[str, list[dict]] = defaultdict(list)
+    static: dict[str, dict] = defaultdict(dict)
     for chunk in reader.stream():
         batch = chunk.to_record_batch()
         cols = {n: batch.column(n).to_pylist() for n in batch.schema.names if not n.startswith("rerun.")}
-        steps = cols.pop("step", [None] * batch.num_rows)
+        if chunk.is_static:
+            static[chunk.entity_path].update({k: v[-1] for k, v in cols.items()})
+            continue
+        steps = cols.pop("step")
         for i in range(batch.num_rows):
             rows[chunk.entity_path].append({"step": steps[i], **{k: v[i] for k, v in cols.items()}})
     for entity_rows in rows.values():
-        entity_rows.sort(key=lambda r: -1 if r["step"] is None else r["step"])
-    return rows
+        entity_rows.sort(key=lambda r: r["step"])
+    return rows, static
 
 
 def latest(rows: list[dict], column: str, step: int):
     """The value of ``column`` in effect at ``step`` (latest-at, as the viewer shows it)."""
     value = None
     for r in rows:
-        if r["step"] is not None and r["step"] > step:
+        if r["step"] > step:
             break
         if r.get(column) is not None:
             value = r[column]
@@ -127,10 +132,10 @@ def test_behavior_recording_holds_the_episodes(spray_path, arena, tmp_path):
     assert done.results == [expected], "inspection plays exactly what opfor run plays"
     assert out.is_file() and not out.with_name(out.name + ".tmp").exists()
 
-    rows = read_rrd(out)
+    rows, static = read_rrd(out)
+    assert {"/a/arena", "/a/arena/walls"} <= set(static) and "/a/arena/walls" not in rows
+    assert static["/a/behavior/state"]["StateConfiguration:values"] == ["shoot", "reload", "turn", "walk"]
     for entity in (
-        "/a/arena",
-        "/a/arena/walls",
         "/a/arena/agent",
         "/a/arena/heading",
         "/a/arena/rays",
@@ -149,15 +154,14 @@ def test_behavior_recording_holds_the_episodes(spray_path, arena, tmp_path):
         "/a/behavior/action",
     ):
         assert entity in rows, entity
-    assert not any(e.startswith("/b") or e.startswith("/a/policy") for e in rows)
-    assert all(r["step"] is None for r in rows["/a/arena/walls"])
+    assert not any(e.startswith("/b") or e.startswith("/a/policy") for e in [*rows, *static])
 
     stride = frame_stride(arena)
     agent_steps = [r["step"] for r in rows["/a/arena/agent"]]
     # One frame per decision plus the frame where the episode ended, each episode in its own slot.
     assert agent_steps == [k * stride + t for k, r in enumerate(expected) for t in range(r.steps + 1)]
     assert all(len(r["LineStrips2D:strips"]) == arena.sensor.rays for r in rows["/a/arena/rays"])
-    returns = [r["Scalars:scalars"][0] for r in rows["/a/plots/return"] if r["step"] is not None]
+    returns = [r["Scalars:scalars"][0] for r in rows["/a/plots/return"]]
     ends = np.cumsum([r.steps for r in expected]) - 1
     assert [returns[i] for i in ends] == pytest.approx([r.episode_return for r in expected])
 
@@ -197,7 +201,7 @@ def test_compare_puts_two_sources_side_by_side(fsm_path, rush_path, arena, tmp_p
     out = tmp_path / "cmp.rrd"
     assert main(["inspect", str(fsm_path), "--compare", str(rush_path), "--out", str(out), "--seed", "2",
                  "--arena", str(_arena_file(tmp_path, arena))]) == 0  # fmt: skip
-    rows = read_rrd(out)
+    rows, static = read_rrd(out)
     for prefix in ("/a", "/b"):
         assert {
             f"{prefix}/arena/agent",
@@ -211,6 +215,9 @@ def test_compare_puts_two_sources_side_by_side(fsm_path, rush_path, arena, tmp_p
         b = latest(rows[f"/b/arena/soldiers/{side}"], "Points2D:positions", 0)
         assert a == b and len(a) == 10
     assert rows["/a/arena/agent"][0]["Points2D:positions"] == rows["/b/arena/agent"][0]["Points2D:positions"]
+    assert static["/a/plots/return"]["SeriesLines:names"] == ["killbox return"]
+    assert static["/b/plots/return"]["SeriesLines:names"] == ["rush return"]
+    assert static["/a/plots/return"]["SeriesLines:colors"] != static["/b/plots/return"]["SeriesLines:colors"]
     assert texts(rows["/b/events"], "wall hit:"), "rush walks into a wall"
     assert not texts(rows["/a/events"], "wall hit:")
 
@@ -243,7 +250,7 @@ def test_dataset_replay_matches_the_recording(fsm_path, arena, tmp_path):
         assert r.steps == len(cols["actions"]) and r.episode_return == pytest.approx(
             float(cols["rewards"].sum())
         )
-    rows = read_rrd(out)
+    rows, _ = read_rrd(out)
     stored = ds.episode(1)
     actions = [s for r in rows["/a/behavior/action"] for s in r.get("StateChange:state") or []]
     changes = [a for i, a in enumerate(stored["actions"]) if i == 0 or a != stored["actions"][i - 1]]
@@ -280,10 +287,10 @@ def test_policy_logs_action_probabilities(arena, tmp_path):
     save_run(tmp_path / "run", policy, arena, config={}, metrics={})
     out = tmp_path / "policy.rrd"
     done = inspect_sources(tmp_path / "run", out=out, seed=1)
-    rows = read_rrd(out)
+    rows, static = read_rrd(out)
     steps = done.results[0][0].steps
     bars = rows["/a/policy/action_probs"]
-    probs = np.array([r["Scalars:scalars"] for r in rows["/a/policy/probs"] if r["step"] is not None])
+    probs = np.array([r["Scalars:scalars"] for r in rows["/a/policy/probs"]])
     assert len(bars) == steps == len(probs)
     assert probs.shape == (steps, len(VOCABULARY.actions)) and np.allclose(probs.sum(axis=1), 1.0)
     # Deterministic: the logged action is the most probable one.
@@ -294,6 +301,7 @@ def test_policy_logs_action_probabilities(arena, tmp_path):
         if action:
             assert VOCABULARY.actions[int(np.argmax(probs[step]))] == action
     assert "/a/behavior/state" not in rows
+    assert static["/a/policy/probs"]["SeriesLines:names"] == list(VOCABULARY.actions)
 
 
 def test_cli_refuses_bad_input_with_a_message(fsm_path, tmp_path, capsys):

@@ -146,6 +146,36 @@ class ArenaLogger:
         size = self.arena.size
         # rerun's 2D views draw y downwards; the arena's headings turn counter-clockwise with y up.
         self._log("arena", entity=rr.Transform3D(translation=[0, size, 0], scale=[1, -1, 1]), static=True)
+        # Styles that never change are logged once; each frame sends only what moves (a partial update).
+        a = self.arena
+        self._log(
+            "arena",
+            "agent",
+            entity=rr.Points2D.from_fields(
+                radii=a.agent.radius, colors=self.color, show_labels=True, draw_order=40
+            ),
+            static=True,
+        )
+        self._log(
+            "arena",
+            "heading",
+            entity=rr.Arrows2D.from_fields(colors=self.color, radii=rr.Radius.ui_points(1.5), draw_order=41),
+            static=True,
+        )
+        self._log(
+            "arena",
+            "rays",
+            entity=rr.LineStrips2D.from_fields(radii=rr.Radius.ui_points(1.0), draw_order=10),
+            static=True,
+        )
+        for name, color in (("enemy", ENEMY_COLOR), ("friendly", FRIENDLY_COLOR)):
+            self._log(
+                "arena",
+                "soldiers",
+                name,
+                entity=rr.Points2D.from_fields(radii=a.soldiers.radius, colors=color, draw_order=30),
+                static=True,
+            )
         walls = box_walls(size)
         self._log(
             "arena",
@@ -271,27 +301,12 @@ class ArenaLogger:
     def _log_agent(self, pose: tuple[float, float, float], obs: np.ndarray, text: str) -> None:
         x, y, heading = pose
         a = self.arena
-        self._log(
-            "arena",
-            "agent",
-            entity=rr.Points2D(
-                [[x, y]],
-                radii=a.agent.radius,
-                colors=self.color,
-                labels=[text],
-                show_labels=True,
-                draw_order=40,
-            ),
-        )
+        self._log("arena", "agent", entity=rr.Points2D.from_fields(positions=[[x, y]], labels=[text]))
         self._log(
             "arena",
             "heading",
-            entity=rr.Arrows2D(
-                origins=[[x, y]],
-                vectors=[[2.5 * math.cos(heading), 2.5 * math.sin(heading)]],
-                colors=self.color,
-                radii=rr.Radius.ui_points(1.5),
-                draw_order=41,
+            entity=rr.Arrows2D.from_fields(
+                origins=[[x, y]], vectors=[[2.5 * math.cos(heading), 2.5 * math.sin(heading)]]
             ),
         )
         rays = a.sensor.rays
@@ -303,11 +318,8 @@ class ArenaLogger:
         self._log(
             "arena",
             "rays",
-            entity=rr.LineStrips2D(
-                np.stack([start, ends], axis=1),
-                colors=RAY_COLORS[np.argmax(table[:, 1:], axis=1)],
-                radii=rr.Radius.ui_points(1.0),
-                draw_order=10,
+            entity=rr.LineStrips2D.from_fields(
+                strips=np.stack([start, ends], axis=1), colors=RAY_COLORS[np.argmax(table[:, 1:], axis=1)]
             ),
         )
         seg = (len(self._trail) - 1) // TRAIL_SEGMENT
@@ -325,19 +337,10 @@ class ArenaLogger:
 
     def _log_soldiers(self, env: KillBoxEnv) -> None:
         side = env.soldier_side
-        for name, s, color in (("enemy", 0, ENEMY_COLOR), ("friendly", 1, FRIENDLY_COLOR)):
+        for name, s in (("enemy", 0), ("friendly", 1)):
             keep = env.alive & (side == s)
-            self._log(
-                "arena",
-                "soldiers",
-                name,
-                entity=rr.Points2D(
-                    np.stack([env.soldier_x[keep], env.soldier_y[keep]], axis=1),
-                    radii=self.arena.soldiers.radius,
-                    colors=color,
-                    draw_order=30,
-                ),
-            )
+            positions = np.stack([env.soldier_x[keep], env.soldier_y[keep]], axis=1)
+            self._log("arena", "soldiers", name, entity=rr.Points2D.from_fields(positions=positions))
         dead = ~env.alive
         if dead.any():
             self._log(
