@@ -234,3 +234,15 @@ def test_minari_export_reads_back(reference, tmp_path, monkeypatch):
         export_minari(ds, "opfor/tiny-fsm-v0")
     with pytest.raises(OpforError, match="not a Minari dataset id"):
         export_minari(ds, "no version")
+
+
+def test_a_behavior_tree_records_its_paths(tmp_path):
+    bt = ROOT / "behaviors" / "killbox_bt.yaml"
+    ds = load_dataset(
+        record_dataset(bt, tmp_path / "bt", arena=tiny_arena(), steps=600, seed=3, progress=False)
+    )
+    tree = load_behavior(bt, VOCABULARY)
+    assert ds.label_names == tree.labels and ds.meta["behavior"]["kind"] == tree.kind
+    assert ds.column("label").max() < len(tree.labels)
+    info = dataset_info(ds)
+    assert info["transitions"] is None and sum(v["steps"] for v in info["labels"].values()) == ds.num_steps

@@ -412,6 +412,11 @@ class _Progress:
         self.total = total
         self.count = done
 
+    def finish(self, done: int) -> None:
+        """Show ``done`` steps (workers' last counts may still be in flight when the results are in)."""
+        if self.bar is not None:
+            self.advance(done - self.count)
+
     def advance(self, n: int) -> None:
         """Count ``n`` more recorded steps."""
         if self.bar is not None:
@@ -629,6 +634,7 @@ def record_dataset(
                 recorded = _record_inline(plan, done, steps, bar)
             else:
                 recorded = _record_parallel(plan, done, steps, workers, bar)
+            bar.finish(sum(d["steps"] for d in done.values()))
         recorded_steps = sum(done[i]["steps"] for i in recorded)
         need = shards_needed(done, E * config.episode_steps, steps)
         for i in [i for i in done if i >= need]:

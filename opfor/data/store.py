@@ -450,6 +450,14 @@ class Dataset:
         self.episode_returns = np.array([e[3] for s in shards for e in s.episode_rows], dtype=np.float64)
         self.episode_lengths = np.array([e.length for e in self.episodes], dtype=np.int64)
         test = np.asarray(meta["split"]["test_episodes"], dtype=np.int64)
+        if test.size and (test.min() < 0 or test.max() >= self.num_episodes):
+            raise OpforError(
+                Diagnostic(
+                    Location(str(path / META)),
+                    f"the split names episodes outside 0..{self.num_episodes - 1}; "
+                    "store a new one with `opfor dataset split`",
+                )
+            )
         mask = np.zeros(self.num_episodes, dtype=bool)
         mask[test] = True
         self.test_episodes = np.flatnonzero(mask)
