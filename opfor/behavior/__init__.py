@@ -11,13 +11,17 @@ from pathlib import Path
 
 from opfor.behavior.base import Behavior, ConditionScope, Vocabulary
 from opfor.behavior.fsm import StateMachine, build_state_machine
+from opfor.behavior.tree import BehaviorTree, build_behavior_tree
 from opfor.errors import Diagnostic, Diagnostics, OpforError, did_you_mean
 from opfor.yamlio import YMap, load_yaml_text, read_text
 
 Builder = Callable[[YMap, str, str, Vocabulary, Diagnostics], Behavior | None]
 
 # kind -> builder; the behavior-tree module adds its own entry.
-BUILDERS: dict[str, Builder] = {"state_machine": build_state_machine}
+BUILDERS: dict[str, Builder] = {
+    "state_machine": build_state_machine,
+    "behavior_tree": build_behavior_tree,
+}
 
 
 def load_behavior(
@@ -50,4 +54,12 @@ def load_behavior(
     return behavior
 
 
-__all__ = ["BUILDERS", "Behavior", "ConditionScope", "StateMachine", "Vocabulary", "load_behavior"]
+__all__ = [
+    "BUILDERS",
+    "Behavior",
+    "BehaviorTree",
+    "ConditionScope",
+    "StateMachine",
+    "Vocabulary",
+    "load_behavior",
+]
