@@ -132,29 +132,27 @@ class BehaviorTree(Behavior):
         """The tree as a mermaid flowchart or a graphviz digraph, children left to right in order."""
         if fmt not in ("mermaid", "dot"):
             raise OpforError(f"unknown diagram format '{fmt}'; use mermaid or dot")
-        ids: dict[int, str] = {}
+        nodes = list(self.root.walk())
+        ids = {id(node): f"n{i}" for i, node in enumerate(nodes)}
         rows: list[tuple[str, n.Node, list[str]]] = []
-        edges: list[tuple[str, str]] = []
-
-        def visit(node: n.Node) -> str:
-            ident = ids[id(node)] = f"n{len(ids)}"
-            lines = []
-            if node.subtree:
-                lines.append(f"subtree {node.subtree}")
+        for node in nodes:
+            lines = [f"subtree {node.subtree}"] if node.subtree else []
             if isinstance(node, n.Action):
                 lines.append(node.path)
             elif node.name:
                 lines.append(node.name)
             lines.append(node.describe(self.vocabulary.actions))
-            rows.append((ident, node, lines))
-            for child in node.children:
-                edges.append((ident, visit(child)))
-            return ident
-
-        visit(self.root)
+            rows.append((ids[id(node)], node, lines))
+        edges = [(ids[id(node)], ids[id(child)]) for node in nodes for child in node.children]
         default = f"no action chosen: {self.vocabulary.actions[self.default_action]}"
         if fmt == "dot":
-            shapes = {"composite": "box", "decorator": "hexagon", "condition": "ellipse", "leaf": "note"}
+            shapes = {
+                "composite": "box",
+                "decorator": "hexagon",
+                "condition": "ellipse",
+                "action": "box",
+                "set": "note",
+            }
             out = [f'digraph "{_dot(self.name)}" {{', "  ordering=out;", '  node [fontname="Helvetica"];']
             for ident, node, lines in rows:
                 style = ', style="rounded,filled", fillcolor="#e8f0fe"' if isinstance(node, n.Action) else ""
@@ -167,11 +165,12 @@ class BehaviorTree(Behavior):
             "composite": ('["', '"]'),
             "decorator": ('{{"', '"}}'),
             "condition": ('(["', '"])'),
-            "leaf": ('[["', '"]]'),
+            "action": ('("', '")'),
+            "set": ('[["', '"]]'),
         }
         out = ["flowchart TD"]
         for ident, node, lines in rows:
-            left, right = ('("', '")') if isinstance(node, n.Action) else shapes_md[_family(node)]
+            left, right = shapes_md[_family(node)]
             out.append(f"    {ident}{left}{'<br/>'.join(_mermaid(line) for line in lines)}{right}")
         out += [f"    {a} --> {b}" for a, b in edges]
         out.append(f'    default["{_mermaid(default)}"]')
@@ -185,7 +184,7 @@ def _family(node: n.Node) -> str:
         return "decorator"
     if isinstance(node, n.Condition):
         return "condition"
-    return "leaf"
+    return "action" if isinstance(node, n.Action) else "set"
 
 
 def _dot(text: str) -> str:

@@ -119,7 +119,6 @@ class TreeBuilder:
         self.blackboard: dict[str, tuple[float | bool, Location]] = {}
         self.subtree_raw: dict[str, tuple[Any, Location, Unit]] = {}
         self.subtrees: dict[str, Spec | None] = {}
-        self.errors_seen: set[tuple[Location | None, str]] = set()
 
     # ------------------------------------------------------------------------------ pass 1: files
 
@@ -325,6 +324,8 @@ class TreeBuilder:
             )
             return None
         present = [k for k in raw if k in PARAMS]
+        if "action" in present and "set" in present:
+            present.remove("set")  # an action's own assignments, not a set node
         if not present:
             unknown = [k for k in raw if k not in ALL_PARAMS]
             if unknown:
@@ -357,17 +358,25 @@ class TreeBuilder:
                 "(each node of a list starts with its own '- ')",
             )
             return None
+        article = "an" if kind[0] in "aeiou" else "a"
         if kind in LEAVES:
-            name = self._name(raw, "name", f"a {kind}") if "name" in raw else None
+            name = self._name(raw, "name", f"{article} {kind}") if "name" in raw else None
         else:
-            name = self._name(raw, kind, f"a {kind}")
-        what = _what(kind, name if kind not in LEAVES else None)
+            name = self._name(raw, kind, f"{article} {kind}")
+        if kind == "action":
+            what = f"action '{name or raw['action']}'"
+        elif kind == "subtree":
+            what = f"the reference to subtree '{raw['subtree']}'"
+        elif kind in LEAVES:
+            what = f"a {kind} node"
+        else:
+            what = _what(kind, name)
         allowed = PARAMS[kind]
         for key in raw:
             if key in (kind, "description") or key in allowed:
                 continue
             if key == "name":
-                msg = f"a {kind} is named by its value: write '{kind}: NAME'"
+                msg = f"{article} {kind} is named by its value: write '{kind}: NAME'"
             elif key == "children" and kind in DECORATORS:
                 count = len(raw[key]) if isinstance(raw[key], list) else 1
                 msg = (
@@ -379,7 +388,7 @@ class TreeBuilder:
             else:
                 msg = (
                     f"unknown key '{key}' in {what}{did_you_mean(str(key), allowed)}; "
-                    f"a {kind} takes: {', '.join(allowed)}"
+                    f"{article} {kind} takes: {', '.join(allowed)}"
                 )
             self.diags.error(raw.key_loc(key), msg)
         spec = Spec(kind, name, raw.location)
@@ -600,35 +609,48 @@ class TreeBuilder:
         for child in spec.children:
             self.check_parallels(child)
 
+    def check_paths(self, root: Spec | None) -> None:
+        """Every action leaf's path (its label) must be unique: the same walk as ``instantiate``."""
+        seen: dict[str, Location] = {}
+
+        def walk(spec: Spec | None, prefix: str, inside: tuple[str, ...]) -> None:
+            if spec is None:
+                return
+            if spec.kind == "subtree":
+                target = spec.params["target"]
+                if target not in inside:  # a cycle is reported by check_subtree_cycles
+                    walk(self.subtrees.get(target), _join(prefix, spec.name or target), (*inside, target))
+                return
+            path = _join(prefix, spec.name)
+            if spec.kind == "action":
+                if path in seen:
+                    self.diags.error(
+                        spec.location,
+                        f"two actions have the path '{path}' (the other is at {seen[path]}); "
+                        "give one of them, or a node above it, another name",
+                    )
+                else:
+                    seen[path] = spec.location
+            for child in spec.children:
+                walk(child, path, inside)
+
+        walk(root, "", ())
+
     # ------------------------------------------------------------------------ pass 3: instantiate
 
-    def _error_once(self, loc: Location | None, message: str) -> None:
-        if (loc, message) not in self.errors_seen:
-            self.errors_seen.add((loc, message))
-            self.diags.error(loc, message)
-
-    def instantiate(self, spec: Spec, prefix: str, leaves: list[n.Action], out: list) -> n.Node | None:
-        """Runtime nodes for ``spec`` under the path ``prefix``; action leaves go to ``leaves``."""
+    def instantiate(self, spec: Spec, prefix: str, leaves: list[n.Action], out: list) -> n.Node:
+        """Runtime nodes for a valid ``spec`` under the path ``prefix``; action leaves go to ``leaves``."""
         kind, params = spec.kind, spec.params
         if kind == "subtree":
             target = params["target"]
-            body = self.subtrees.get(target)
-            if body is None:
-                return None
+            body = self.subtrees[target]
+            assert body is not None  # a subtree that did not parse is an error reported already
             node = self.instantiate(body, _join(prefix, spec.name or target), leaves, out)
-            if node is not None and node.subtree is None:
+            if node.subtree is None:
                 node.subtree = target
             return node
         path = _join(prefix, spec.name)
         if kind == "action":
-            for leaf in leaves:
-                if leaf.path == path:
-                    self._error_once(
-                        spec.location,
-                        f"two actions have the path '{path}' (the other is at {leaf.location}); "
-                        "give one of them, or a node above it, another name",
-                    )
-                    return None
             if "assigns" in params or ("until" in params and params["duration"] is not None):
                 cls = n.Action
             else:
@@ -655,8 +677,6 @@ class TreeBuilder:
         if kind == "set":
             return n.SetValues(spec.name, params["assigns"], params["texts"], self.state, spec.location)
         children = [self.instantiate(c, path, leaves, out) for c in spec.children]
-        if any(c is None for c in children):
-            return None
         if kind == "sequence":
             cls = n.MemorySequence if params["memory"] else n.Sequence
             return cls(spec.name, children, spec.location)
@@ -716,13 +736,12 @@ class TreeBuilder:
         self.check_subtree_cycles()
         for spec in (root, *self.subtrees.values()):
             self.check_parallels(spec)
+        self.check_paths(root)
         if self.diags.errors or root is None or default is None:
             return None
         leaves: list[n.Action] = []
         out: list = [None]
         top = self.instantiate(root, "", leaves, out)
-        if self.diags.errors or top is None:
-            return None
         self.warn_unused_subtrees(root)
         return BehaviorTree(
             name=str(node.get("name", self.main.path)),
