@@ -68,3 +68,23 @@ subtrees:
               - condition: enemy_right
               - action: turn_right
                 until: elapsed >= 24 and not enemy_right
+
+# The same behavior keeps the same rules as the state machine's (docs/retention.md), and the
+# tree's rollouts meet them exactly as the machine's do.
+retention:
+  reload-on-forward:
+    description: Whenever it starts moving forward from any other action, it has just reloaded.
+    when: becomes(action == forward)
+    expect: prev(action) == reload
+    threshold: 0.95
+
+  fire-only-at-enemies:
+    description: It fires only down a line of fire that an enemy is on.
+    when: action == fire
+    expect: enemy_ahead
+    threshold: 0.95
+
+  no-friendly-fire:
+    description: No episode with a friendly soldier shot.
+    per_episode: friendly_kills <= 0
+    threshold: 0.95

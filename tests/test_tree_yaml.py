@@ -441,7 +441,12 @@ def test_bad_conditions_are_located_at_their_column(tmp_path):
         ),
         (10, 31, "in condition 'enemy_ahead && seen': unexpected '&&': use 'and'"),
         (12, 30, "in condition 'elapsed >= 3 and': the condition ends where a value was expected"),
-        (13, 18, "in condition 'elapsed > 2': unknown name 'elapsed'"),
+        (
+            13,
+            18,
+            "in condition 'elapsed > 2': unknown name 'elapsed' ('elapsed' is an action's own count: "
+            "it is read in that action's until: and set:)",
+        ),
     ]
 
 

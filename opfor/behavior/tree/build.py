@@ -77,6 +77,7 @@ KIND_HINTS = {
 NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 BLACKBOARD_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 RESERVED = {"and", "or", "not", "true", "false"}
+ELAPSED_HINT = " ('elapsed' is an action's own count: it is read in that action's until: and set:)"
 
 
 @dataclass
@@ -279,7 +280,9 @@ class TreeBuilder:
         try:
             getter = compile_truth(value, scope, raw.text_loc(key))
         except OpforError as exc:
-            self.diags.extend(exc.diagnostics)
+            for d in exc.diagnostics:
+                hint = ELAPSED_HINT if d.message.endswith("unknown name 'elapsed'") else ""
+                self.diags.error(d.location, d.message + hint)
             return None
         return getter, str(value).lower() if isinstance(value, bool) else value
 
