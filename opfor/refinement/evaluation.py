@@ -1,0 +1,223 @@
+"""Evaluation points of a refinement, the retention gate that chooses among them, and ``evaluations.csv``.
+
+At each evaluation point the policy is rolled out (most probable actions by default) on fixed seeds
+(:func:`opfor.evaluate.rollout`, episode ``k`` reset with ``episode_seed(seed, k)``); with
+``--retain`` rules the same rollout also runs the authored behavior as a shadow and checks the
+rules (:func:`opfor.retention.evaluate_retention`), so return and retention are measured on the
+very same episodes. :func:`choose` is the gate: the best-returning (or latest) point among those
+meeting every requirement.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from opfor.arena import ArenaConfig
+from opfor.behavior import Behavior
+from opfor.evaluate import rollout, summarize
+from opfor.policies import OpforPolicy, PolicyAgent, Run
+
+# evaluations.csv column for each summarize() key
+CSV_COLUMNS = {
+    "mean": "mean_return",
+    "median": "median_return",
+    "max": "max_return",
+    "min": "min_return",
+    "std": "std_return",
+    "kills": "kills",
+    "friendly_kills": "friendly_kills",
+    "wall_hits": "wall_hits",
+}
+
+
+@dataclass
+class EvalPoint:
+    """One evaluation of the policy during refinement."""
+
+    steps: int
+    summary: dict[str, float]
+    rules: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> rate, threshold, passed, ...
+    bc_strength: float = 0.0
+    seconds: float = 0.0
+    checkpoint: str | None = None  # the weights' file while the gate may still choose this point
+
+    @property
+    def mean(self) -> float:
+        """Mean return over the point's episodes."""
+        return float(self.summary["mean"])
+
+    @property
+    def passed(self) -> bool:
+        """Every --retain requirement met (vacuously true without requirements)."""
+        return all(r["passed"] for r in self.rules.values())
+
+    @property
+    def failures(self) -> list[str]:
+        """``rule rate < threshold`` for each requirement not met."""
+        return [
+            f"{name} {_pct(r['rate'])} < {_pct(r['threshold'])}"
+            for name, r in self.rules.items()
+            if not r["passed"]
+        ]
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict (the inverse of :meth:`from_json`)."""
+        return {
+            "steps": self.steps,
+            "summary": self.summary,
+            "rules": self.rules,
+            "passed": self.passed,
+            "bc_strength": self.bc_strength,
+            "seconds": self.seconds,
+            "checkpoint": self.checkpoint,
+        }
+
+    @classmethod
+    def from_json(cls, data: dict[str, Any]) -> EvalPoint:
+        """Rebuild from :meth:`to_json`."""
+        return cls(
+            steps=int(data["steps"]),
+            summary=dict(data["summary"]),
+            rules=dict(data["rules"]),
+            bc_strength=float(data["bc_strength"]),
+            seconds=float(data["seconds"]),
+            checkpoint=data.get("checkpoint"),
+        )
+
+
+def _pct(x: float | None) -> str:
+    return "n/a" if x is None else f"{100 * x:.1f}%"
+
+
+def policy_agent(
+    policy: OpforPolicy, arena: ArenaConfig, path: Path, deterministic: bool = True, seed: int = 0
+) -> PolicyAgent:
+    """A :class:`PolicyAgent` over a live (training) policy, through the one history rule."""
+    run = Run(path=path, config={}, metrics={}, arena=arena, policy=policy, info={})
+    return PolicyAgent(run, deterministic=deterministic, seed=seed)
+
+
+class Evaluator:
+    """Rolls a policy out on fixed seeds; with rules, checks them on the same rollout."""
+
+    def __init__(
+        self,
+        arena: ArenaConfig,
+        episodes: int,
+        seed: int,
+        behavior: Behavior | None = None,
+        rules: list | None = None,
+        deterministic: bool = True,
+    ):
+        self.arena, self.episodes, self.seed = arena, episodes, seed
+        self.behavior, self.rules = behavior, rules or []
+        self.deterministic = deterministic
+
+    def __call__(self, policy: OpforPolicy, path: Path) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
+        """The Table-2 summary of the episodes' returns and each rule's verdict."""
+        was_training = policy.training
+        policy.set_training_mode(False)
+        # Sampled actions draw from a generator seeded by the evaluation seed: same seeds, same episodes.
+        agent = policy_agent(policy, self.arena, path, self.deterministic, self.seed)
+        try:
+            if not self.rules:
+                return summarize(rollout(agent, self.arena, self.episodes, self.seed)), {}
+            from opfor.retention import evaluate_retention
+
+            result = evaluate_retention(
+                agent, self.behavior, self.arena, self.episodes, self.seed, rules=self.rules
+            )
+            verdicts = {
+                r.name: {"rate": r.rate, "threshold": r.threshold, "passed": r.passed, "triggers": r.triggers}
+                for r in result.rules
+            }
+            return result.summary, verdicts
+        finally:
+            policy.set_training_mode(was_training)
+
+
+@dataclass(frozen=True)
+class Selection:
+    """Which evaluation point became the final policy, and why."""
+
+    point: EvalPoint
+    gate_passed: bool
+    reason: str
+    rejected: list[dict[str, Any]]  # better-returning points the gate refused, with what they failed
+
+    def to_json(self) -> dict[str, Any]:
+        """A JSON-ready dict for metrics.json."""
+        return {
+            "steps": self.point.steps,
+            "mean": self.point.mean,
+            "gate_passed": self.gate_passed,
+            "reason": self.reason,
+            "rejected": self.rejected,
+        }
+
+
+def choose(points: list[EvalPoint], select: str = "best") -> Selection:
+    """The gate: the best-returning (``select='best'``) or latest point meeting every requirement.
+
+    Ties go to the earlier point. When no point meets every requirement, the same choice is made
+    over all points and ``gate_passed`` is False.
+    """
+    if not points:
+        raise ValueError("no evaluation points to choose from")
+    gated = any(p.rules for p in points)
+    passing = [p for p in points if p.passed]
+    pool = passing or points
+
+    def pick(pool: list[EvalPoint]) -> EvalPoint:
+        if select == "last":
+            return pool[-1]
+        return max(pool, key=lambda p: (p.mean, -p.steps))
+
+    chosen = pick(pool)
+    what = "highest mean return" if select == "best" else "latest"
+    where = f"{len(points)} evaluation points"
+    if not gated:
+        reason = f"the {what} of {where}"
+    elif passing:
+        reason = f"the {what} of the {len(passing)} of {where} that meet every --retain requirement"
+    else:
+        reason = f"no evaluation point meets every --retain requirement; the {what} of all {where}"
+    rejected = [
+        {"steps": p.steps, "mean": p.mean, "failed": p.failures}
+        for p in points
+        if not p.passed and passing and (p.mean > chosen.mean if select == "best" else p.steps > chosen.steps)
+    ]
+    if rejected:
+        reason += "; refused " + ", ".join(f"step {r['steps']} ({'; '.join(r['failed'])})" for r in rejected)
+    return Selection(chosen, bool(passing) or not gated, reason, rejected)
+
+
+def write_evaluations_csv(path: Path, points: list[EvalPoint]) -> None:
+    """Write every evaluation point as one row of ``evaluations.csv`` (tmp + rename)."""
+    rule_names = list(dict.fromkeys(name for p in points for name in p.rules))
+    header = ["steps", "episodes", *CSV_COLUMNS.values(), *(f"rate:{n}" for n in rule_names)]
+    header += ["passed", "bc_strength", "seconds"]
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    writer.writerow(header)
+    for p in points:
+        rates = [p.rules.get(n, {}).get("rate") for n in rule_names]
+        writer.writerow(
+            [
+                p.steps,
+                int(p.summary["episodes"]),
+                *(f"{p.summary[c]:.4f}" for c in CSV_COLUMNS),
+                *("" if r is None else f"{r:.4f}" for r in rates),
+                int(p.passed),
+                f"{p.bc_strength:.4f}",
+                f"{p.seconds:.1f}",
+            ]
+        )
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(buf.getvalue())
+    os.replace(tmp, path)
