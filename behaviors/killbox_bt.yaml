@@ -1,6 +1,6 @@
 # The kill-box behavior of behaviors/killbox_fsm.yaml written as a behavior tree: the same
 # decision at every step (tests/test_tree_equivalence.py rolls both out on the same seeds and
-# compares the actions one by one). docs/behavior-trees.md builds it step by step.
+# compares the actions one by one). docs/behavior-trees-tutorial.md builds it step by step.
 kind: behavior_tree
 name: killbox
 description: Reference kill-box behavior from the paper, as a behavior tree.

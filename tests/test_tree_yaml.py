@@ -9,7 +9,7 @@ import pytest
 
 from opfor.arena import PERCEPT_NAMES, VOCABULARY
 from opfor.behavior import load_behavior
-from opfor.behavior.tree import DEFAULT_LABEL, STATUS_NAMES
+from opfor.behavior.tree import DEFAULT_LABEL
 from opfor.cli import main
 from opfor.errors import OpforError
 
@@ -48,11 +48,6 @@ def errors_of(tmp_path, text, name="t.yaml"):
     ]
 
 
-def statuses(bt):
-    """Status of every named node, by name."""
-    return {node.name: STATUS_NAMES[node.status] for node in bt.nodes() if node.name}
-
-
 HEADER = "kind: behavior_tree\nname: t\ndefault_action: noop\n"  # lines 1-3 of every test tree
 
 
@@ -61,7 +56,7 @@ def src(body):
     return HEADER + textwrap.dedent(body).lstrip("\n")
 
 
-# The tick-by-tick example of docs/behavior-trees.md.
+# The first tree of docs/behavior-trees.md (tests/test_tree_docs.py runs its tick-by-tick table).
 EXAMPLE = """
     kind: behavior_tree
     name: example
@@ -88,28 +83,6 @@ EXAMPLE = """
               name: turn
               duration: 2
 """
-
-
-def test_the_documented_tick_by_tick_example(tmp_path):
-    bt = tree(tmp_path, EXAMPLE)
-    E, B = percepts(enemy_ahead=1), percepts(blocked_ahead=1)
-    # statuses of: root engage enemy fire patrol reload advance turn
-    script = [
-        (percepts(), "reload", "root/patrol/reload", "R F F - R R - -"),
-        (percepts(), "forward", "root/patrol/advance", "R F F - R S R -"),
-        (E, "fire", "root/engage/fire", "R R S R - S - -"),
-        (percepts(), "reload", "root/patrol/reload", "R F F - R R - -"),
-        (B, "turn_right", "root/patrol/turn", "R F F - R S S R"),
-        (B, "turn_right", "root/patrol/turn", "R F F - R S S R"),
-        (B, "reload", "root/patrol/reload", "R F F - R R S S"),
-        (percepts(), "forward", "root/patrol/advance", "R F F - R S R S"),
-    ]
-    names = ["root", "engage", "enemy", "fire", "patrol", "reload", "advance", "turn"]
-    for k, (p, action, label, expected) in enumerate(script):
-        assert A[bt.act(p)] == action, k
-        assert bt.label == label, k
-        got = statuses(bt)
-        assert " ".join("-" if got[x] == "INVALID" else got[x][0] for x in names) == expected, (k, got)
 
 
 def test_labels_are_action_paths_then_the_default(tmp_path):
