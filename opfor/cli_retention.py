@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from rich.console import Console
 from rich.table import Table
@@ -60,6 +61,8 @@ def cmd_retention(args: argparse.Namespace) -> int:
     check_episodes(args.episodes)
     thresholds = dict(parse_retain(text) for text in args.retain)
     behavior = load_checked_behavior(args.behavior)
+    if any(path and Path(path).is_dir() for path in (args.policy, args.against)):
+        _one_inference_thread()
     report = build_report(
         args.policy,
         behavior,
@@ -75,6 +78,15 @@ def cmd_retention(args: argparse.Namespace) -> int:
     print_rule_table(report)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0 if report.passed else EXIT_RULE_FAILED
+
+
+def _one_inference_thread() -> None:
+    # A rollout asks the policy for one action at a time; torch's intra-op threads only contend
+    # for that (measured on the 2-core development machine under load: 9 ms per decision with
+    # 2 threads, 0.55 ms with 1).
+    import torch
+
+    torch.set_num_threads(1)
 
 
 def print_rule_table(report) -> None:
