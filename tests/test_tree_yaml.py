@@ -560,8 +560,7 @@ def test_missing_root_and_default_action(tmp_path):
         (
             1,
             1,
-            "a behavior tree needs 'root:', its top node (a file of subtrees alone can only be included by "
-            "another tree)",
+            "a behavior tree needs 'root:', its top node",
         ),
         (
             3,
@@ -569,6 +568,18 @@ def test_missing_root_and_default_action(tmp_path):
             "unknown key 'root_node' in a behavior tree (did you mean 'root'?); allowed: kind, name, "
             "description, default_action, blackboard, include, subtrees, root, retention",
         ),
+    ]
+
+
+def test_a_library_of_subtrees_says_what_it_is(tmp_path):
+    errors = errors_of(tmp_path, "kind: behavior_tree\nsubtrees:\n  spin: {action: turn_left}\n")
+    assert errors == [
+        (
+            1,
+            1,
+            "this file has subtrees but no 'root:' (and no 'default_action:'): it is a library that trees "
+            "use through 'include:', and cannot run by itself",
+        )
     ]
 
 

@@ -532,17 +532,14 @@ class TreeBuilder:
                 if assigned is not None:
                     spec.params["assigns"], spec.params["texts"] = assigned
 
-    def parse_all(self) -> Spec | None:
+    def parse_all(self, report_missing_root: bool = True) -> Spec | None:
         """Every subtree (used or not, so that all their mistakes show) and the main file's root."""
         for name, (raw, loc, _unit) in self.subtree_raw.items():
             self.subtrees[name] = self.parse(raw, loc)
         node = self.main.node
         if "root" not in node:
-            self.diags.error(
-                node.location,
-                "a behavior tree needs 'root:', its top node (a file of subtrees alone can only be "
-                "included by another tree)",
-            )
+            if report_missing_root:
+                self.diags.error(node.location, "a behavior tree needs 'root:', its top node")
             return None
         return self.parse(node["root"], node.value_loc("root"))
 
@@ -724,7 +721,14 @@ class TreeBuilder:
         self.load_includes(self.main, (Path(self.main.path).resolve(),))
         self.gather()
         default = None
-        if "default_action" not in node:
+        library = "root" not in node and "default_action" not in node and "subtrees" in node
+        if library:
+            self.diags.error(
+                node.location,
+                "this file has subtrees but no 'root:' (and no 'default_action:'): it is a library that "
+                "trees use through 'include:', and cannot run by itself",
+            )
+        elif "default_action" not in node:
             self.diags.error(
                 node.location,
                 "a behavior tree needs 'default_action': the action of a decision in which the tree "
@@ -735,7 +739,7 @@ class TreeBuilder:
             default = self.vocab.action_index(value) if isinstance(value, str) else None
             if default is None:
                 self.diags.error(node.value_loc("default_action"), self.vocab.unknown_action(value))
-        root = self.parse_all()
+        root = self.parse_all(report_missing_root=not library)
         self.check_subtree_cycles()
         for spec in (root, *self.subtrees.values()):
             self.check_parallels(spec)
