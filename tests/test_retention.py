@@ -74,11 +74,17 @@ def test_an_agent_protocol_object_is_a_source(fsm, small_arena):
     assert result.transitions.counts.sum() == len(result.trace) - 2
 
 
-def _numbers_in(text: str) -> str:
-    return re.sub(r"\s+", " ", text)
+@pytest.fixture
+def small_arena_path(tmp_path: Path) -> Path:
+    """The conftest's small arena as a file, for the command line."""
+    path = tmp_path / "small.yaml"
+    path.write_text("kind: arena\nsize: 40.0\nsoldiers:\n  count: 20\nepisode_steps: 200\n")
+    return path
 
 
-def test_cli_report_fails_with_exit_3_and_files_agree(no_reload_path, fsm_path, tmp_path, capsys):
+def test_cli_report_fails_with_exit_3_and_files_agree(
+    no_reload_path, fsm_path, small_arena_path, tmp_path, capsys
+):
     out = tmp_path / "report"
     status = main(
         [
@@ -88,6 +94,8 @@ def test_cli_report_fails_with_exit_3_and_files_agree(no_reload_path, fsm_path, 
             str(fsm_path),
             "--against",
             str(fsm_path),
+            "--arena",
+            str(small_arena_path),
             "--episodes",
             "3",
             "--seed",
@@ -127,24 +135,14 @@ def test_cli_report_fails_with_exit_3_and_files_agree(no_reload_path, fsm_path, 
     assert not list(out.glob(".*.tmp*"))
 
 
-def test_cli_exit_0_when_every_rule_holds_and_retain_overrides(no_reload_path, fsm_path, tmp_path, capsys):
+def test_cli_exit_0_when_every_rule_holds_and_retain_overrides(
+    no_reload_path, fsm_path, small_arena_path, tmp_path, capsys
+):
     args = ["retention", str(no_reload_path), "--behavior", str(fsm_path), "--episodes", "1"]
+    args += ["--arena", str(small_arena_path)]
     assert main([*args, "--out", str(tmp_path / "a"), "--retain", "reload-on-forward>=0%"]) == 0
-    assert (
-        main(
-            [
-                "retention",
-                str(fsm_path),
-                "--behavior",
-                str(fsm_path),
-                "--episodes",
-                "1",
-                "--out",
-                str(tmp_path / "b"),
-            ]
-        )
-        == 0
-    )
+    reference = ["retention", str(fsm_path), "--behavior", str(fsm_path), "--episodes", "1"]
+    assert main([*reference, "--arena", str(small_arena_path), "--out", str(tmp_path / "b")]) == 0
     data = json.loads((tmp_path / "a" / "retention.json").read_text())
     assert data["passed"] and data["rules"][0]["threshold"] == 0.0
 
@@ -236,3 +234,26 @@ def test_a_policy_run_dir_is_checked_in_its_own_arena(random_run, fsm_path, tmp_
     args = ["retention", str(random_run), "--behavior", str(fsm_path), "--arena", str(arena)]
     assert main([*args, "--episodes", "1", "--out", str(tmp_path / "r2")]) == 1
     assert "made for an arena with 11 rays" in capsys.readouterr().err
+
+
+def test_the_tree_and_the_machine_are_the_same_behavior_to_retention(fsm_path, small_arena):
+    tree_path = fsm_path.with_name("killbox_bt.yaml")
+    # The machine checked against the tree: the tree's rules, the tree as shadow, tree-path states.
+    result = evaluate_retention(fsm_path, tree_path, small_arena, episodes=3, seed=2)
+    assert result.behavior.kind == "behavior_tree" and result.passed
+    assert result.agreement.overall == 1.0
+    occupancy = result.label_occupancy
+    assert occupancy["root/patrol/advance"] > 0.2 and sum(occupancy.values()) == pytest.approx(1.0)
+    back = evaluate_retention(tree_path, fsm_path, small_arena, episodes=3, seed=2)
+    assert back.agreement.overall == 1.0 and (back.trace.actions == result.trace.actions).all()
+
+
+def test_the_shadow_is_built_from_the_loaded_text_not_the_file(tmp_path, fsm_path, small_arena):
+    from opfor.retention import load_reference
+
+    path = tmp_path / "fsm.yaml"
+    path.write_text(fsm_path.read_text())
+    behavior = load_reference(path)
+    path.write_text("an edit saved while a refinement runs: not YAML a behavior loader accepts: [")
+    result = evaluate_retention(behavior, behavior, small_arena, episodes=1, seed=0)
+    assert result.passed and result.agreement.overall == 1.0

@@ -17,12 +17,13 @@ from pathlib import Path
 from typing import Any
 
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
-from opfor.behavior import Behavior, load_behavior
-from opfor.errors import Diagnostic, Location, OpforError
+from opfor.behavior import BUILDERS, Behavior, load_behavior
+from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
 from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, summarize
 from opfor.retention.measures import Agreement, Transitions, agreement, occupancy, transitions
 from opfor.retention.rules import Rule, RuleResult, apply_thresholds, evaluate_rules, load_rules
 from opfor.retention.trace import Trace, record_trace
+from opfor.yamlio import load_yaml_text
 
 
 @dataclass
@@ -75,12 +76,21 @@ def load_reference(spec: Behavior | str | Path) -> Behavior:
 
 
 def shadow_of(behavior: Behavior) -> Behavior:
-    """A fresh instance of ``behavior`` to run beside a source (state is never shared)."""
-    fresh = load_behavior(behavior.source, behavior.vocabulary)
-    if fresh.sha256 != behavior.sha256:
-        raise OpforError(
-            Diagnostic(Location(behavior.source), "changed on disk since it was loaded; run the check again")
-        )
+    """A fresh instance of ``behavior`` to run beside a source (state is never shared).
+
+    Built from the text the behavior was loaded from, not from its file: a designer saving an
+    edit while a long refinement runs must not change (or stop) the checks at its evaluation points.
+    """
+    diags = Diagnostics()
+    fresh = BUILDERS[behavior.kind](
+        load_yaml_text(behavior.text, behavior.source),
+        behavior.source,
+        behavior.text,
+        behavior.vocabulary,
+        diags,
+    )
+    diags.raise_if_errors()
+    assert fresh is not None
     return fresh
 
 
