@@ -6,8 +6,10 @@ Records into a temporary directory with ``record_dataset`` (process start, rollo
 fsync'd atomic shard writes and metadata all inside the timed span), loads it back with every
 checksum verified, then runs ``../shared/bench/bare_pymunk.py --procs WORKERS`` in the same
 command, and prints one line:
-``record steps=... workers=... wall_s=... steps_per_s=... bare_steps_per_s=... ratio=...
-load_s=... peak_rss_mb=... dataset_mb=...``. ``peak_rss_mb`` is an upper bound on the whole
+``record steps=... workers=... wall_s=... cpu_s=... steps_per_s=... bare_steps_per_s=...
+ratio=... load_s=... peak_rss_mb=... dataset_mb=...``. ``cpu_s`` is the CPU time of the recorder
+and its workers (what the wall time would be times ``workers`` on an idle machine, and a figure
+that other load on the machine barely moves); ``peak_rss_mb`` is an upper bound on the whole
 process tree: the recorder's peak plus ``workers`` times the largest worker's peak.
 """
 
@@ -36,6 +38,12 @@ def bare_rate(procs: int) -> float:
     return float(out.split("steps_per_s=")[1].split()[0])
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process and its finished children."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def main() -> None:
     """Run the recording and the bare loop; print one line."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -48,9 +56,11 @@ def main() -> None:
         )
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "ds"
+        cpu0 = cpu_seconds()
         start = time.perf_counter()
         record_dataset(FSM, out, steps=args.steps, workers=args.workers, progress=False)
         wall = time.perf_counter() - start
+        cpu = cpu_seconds() - cpu0
         start = time.perf_counter()
         ds = load_dataset(out)
         load_s = time.perf_counter() - start
@@ -61,8 +71,8 @@ def main() -> None:
     bare = bare_rate(args.workers)
     rate = steps / wall
     print(
-        f"record steps={steps} workers={args.workers} wall_s={wall:.2f} steps_per_s={rate:.0f} "
-        f"bare_steps_per_s={bare:.0f} ratio={rate / bare:.2f} load_s={load_s:.2f} "
+        f"record steps={steps} workers={args.workers} wall_s={wall:.2f} cpu_s={cpu:.2f} "
+        f"steps_per_s={rate:.0f} bare_steps_per_s={bare:.0f} ratio={rate / bare:.2f} load_s={load_s:.2f} "
         f"peak_rss_mb={kb / 1024:.0f} dataset_mb={size_mb:.0f}"
     )
 
