@@ -14,7 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from opfor.cli_authoring import add_arena_option, check_episodes, load_checked_behavior
-from opfor.retention.rules import parse_retain
+from opfor.retention.rules import format_rate, parse_retain
 
 EXIT_RULE_FAILED = 3
 
@@ -100,7 +100,7 @@ def print_rule_table(report) -> None:
         cells = []
         for r in report.results:
             rr = r.rule(rule.name)
-            rate = "never triggered" if rr.rate is None else f"{rr.rate:.1%}"
+            rate = "never triggered" if rr.rate is None else format_rate(rr.rate, rr.threshold)
             cells.append(f"[{'green' if rr.passed else 'red'}]{rate}[/]")
         table.add_row(rule.name, f"{rule.threshold:.1%}", *cells)
     table.add_section()

@@ -12,6 +12,7 @@ import pytest
 from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.retention import evaluate_retention, load_rules
+from opfor.retention.rules import format_rate
 
 # The reference machine with one change: entering advance no longer reloads, so it never reloads
 # (and stops firing once its magazine is empty).
@@ -120,7 +121,7 @@ def test_cli_report_fails_with_exit_3_and_files_agree(
     # The same numbers in all three files.
     for src in data["sources"]:
         for rule in src["rules"]:
-            cell = f"{rule['rate']:.1%} of {rule['triggers']}"
+            cell = f"{format_rate(rule['rate'], rule['threshold'])} of {rule['triggers']}"
             assert cell in md and cell in page, (src["name"], rule["name"], cell)
         mean = f"{src['returns']['mean']:.2f}"
         assert f"| {src['name']} | {mean} |" in md and f"<td>{mean}</td>" in page

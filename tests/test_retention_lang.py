@@ -339,6 +339,15 @@ def test_thresholds_override_by_name_and_retain_parses():
             parse_retain(bad)
 
 
+def test_a_failing_rate_never_prints_as_its_threshold():
+    from opfor.retention.rules import format_rate
+
+    assert format_rate(0.9496, 0.95) == "94.96%"
+    assert format_rate(0.95, 0.95) == "95.0%"
+    assert format_rate(0.5, 0.95) == "50.0%"
+    assert format_rate(None, 0.95) == "n/a"
+
+
 def test_unknown_threshold_names_are_errors(fsm):
     from opfor.retention import load_rules
 

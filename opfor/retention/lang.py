@@ -22,6 +22,7 @@ mean what they say in a machine whose state is named after its action.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -177,10 +178,8 @@ class Compiler:
                 )
             index = self.member_index(sym.name, other.type, sym.pos)
             return Value(lambda t: fn(other.fn(t), index), CONDITION)
-        if left.type in ENUMS or right.type in ENUMS:
-            if left.type != right.type:
-                raise ExprError(node.pos, f"'{node.op}' cannot compare {_a(left.type)} with {_a(right.type)}")
-            return Value(lambda t: fn(left.fn(t), right.fn(t)), CONDITION)
+        if (left.type in ENUMS or right.type in ENUMS) and left.type != right.type:
+            raise ExprError(node.pos, f"'{node.op}' cannot compare {_a(left.type)} with {_a(right.type)}")
         return Value(lambda t: fn(left.fn(t), right.fn(t)), CONDITION)
 
     def member_index(self, name: str, type_: str, pos: int) -> int:
@@ -205,7 +204,7 @@ class Compiler:
         if value.type == NUMBER:
             fn = value.fn
             return Value(lambda t: _truth(fn(t)), CONDITION)
-        raise ExprError(node.pos, self._not_a(value, node, "a condition"))
+        raise ExprError(node.pos, self.not_a(value, node, "a condition"))
 
     def number(self, node: Node, where: str) -> Value:
         """Compile ``node`` where a number is expected (a condition counts 1 when true)."""
@@ -215,9 +214,10 @@ class Compiler:
         if value.type == CONDITION:  # numpy adds booleans as "or"; a true condition counts 1
             fn = value.fn
             return Value(lambda t: np.asarray(fn(t), dtype=float), NUMBER)
-        raise ExprError(node.pos, self._not_a(value, node, f"a number for {where}"))
+        raise ExprError(node.pos, self.not_a(value, node, f"a number for {where}"))
 
-    def _not_a(self, value: Value, node: Node, expected: str) -> str:
+    def not_a(self, value: Value, node: Node, expected: str) -> str:
+        """The message for a value of the wrong type where ``expected`` is needed."""
         if value.type == SYMBOL:
             return (
                 f"'{value.name}' is {self.scope.what_is(value.name)}, not {expected}; "
@@ -250,7 +250,7 @@ class Compiler:
         return self.text[start:].strip()
 
 
-class RuleScope:
+class RuleScope(ABC):
     """What names, action/state names and functions mean in one kind of rule expression."""
 
     def __init__(self, actions: Sequence[str], labels: Sequence[str]):
@@ -273,24 +273,25 @@ class RuleScope:
         """The variable a bare action/state name is compared with."""
         return "action" if name in self._members[ACTION] else "label"
 
+    @abstractmethod
     def variable(self, name: str) -> Value | None:
         """A typed column for ``name``, or None."""
-        raise NotImplementedError
 
+    @abstractmethod
     def names(self) -> Iterable[str]:
         """Every variable name, for "did you mean"."""
-        raise NotImplementedError
 
+    @abstractmethod
     def function(self, call: Call, compiler: Compiler) -> Value | None:
         """A typed column for a function call, or None."""
-        raise NotImplementedError
 
+    @abstractmethod
     def function_names(self) -> list[str]:
         """Every function name, for messages."""
-        raise NotImplementedError
 
 
-# Functions of a step rule: name -> (signature for messages, builder method name).
+# Trace operators of a step rule: name -> its one-line meaning (in arity messages); each is
+# built by the StepScope method _fn_<name>.
 STEP_FUNCTIONS = {
     "prev": "prev(x) / prev(x, k): x one (or k) decisions earlier",
     "next": "next(x) / next(x, k): x one (or k) decisions later",
@@ -350,7 +351,7 @@ class StepScope(RuleScope):
         self._arity(call, 1, 2)
         inner = compiler.compile(call.args[0])
         if inner.type == SYMBOL:
-            raise ExprError(call.args[0].pos, compiler._not_a(inner, call.args[0], "a value that changes"))
+            raise ExprError(call.args[0].pos, compiler.not_a(inner, call.args[0], "a value that changes"))
         k = compiler.int_constant(call.args[1], "the shift", 1) if len(call.args) == 2 else 1
         fill, fn = _FILL[inner.type], inner.fn
         return Value(lambda t: t.shift(fn(t), direction * k, fill), inner.type)
@@ -400,7 +401,7 @@ class StepScope(RuleScope):
         self._arity(call, 1, 1)
         inner = compiler.compile(call.args[0])
         if inner.type == SYMBOL:
-            raise ExprError(call.args[0].pos, compiler._not_a(inner, call.args[0], "a value that changes"))
+            raise ExprError(call.args[0].pos, compiler.not_a(inner, call.args[0], "a value that changes"))
         fn = inner.fn
 
         def column(t: Any) -> Any:
@@ -520,13 +521,3 @@ def _step_name_in(message: str, scope: EpisodeScope) -> str | None:
         return None
     name = message[len(prefix) :].split("'", 1)[0]
     return name if scope.steps.variable(name) is not None else None
-
-
-def step_functions_doc() -> list[str]:
-    """One line per trace operator (for documentation and ``--help``)."""
-    return list(STEP_FUNCTIONS.values())
-
-
-def episode_functions_doc() -> list[str]:
-    """One line per per-episode aggregate."""
-    return list(EPISODE_FUNCTIONS.values())

@@ -14,6 +14,7 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Patch
 
 from opfor.retention.check import RetentionResult
+from opfor.retention.rules import format_rate
 
 REFERENCE_COLOR = "#8c8c8c"
 SUBJECT_COLORS = ("#1f77b4", "#ff7f0e", "#2ca02c", "#d62728")
@@ -49,7 +50,7 @@ def rule_rates(results: Sequence[RetentionResult]) -> bytes:
             if rr.interval:
                 lo, hi = rr.interval
                 ax.plot([lo, hi], [y[i], y[i]], color="black", linewidth=0.8)
-            ax.text(min(rr.rate, 1.0) + 0.01, y[i], f"{rr.rate:.1%}", va="center", fontsize=7)
+            ax.text(rr.rate + 0.01, y[i], format_rate(rr.rate, rr.threshold), va="center", fontsize=7)
     for i, rr in enumerate(results[0].rules):
         ax.plot([rr.threshold] * 2, [i - 0.45, i + 0.45], color="black", linewidth=2)
     ax.set_yticks(np.arange(n), rules)

@@ -34,7 +34,7 @@ from opfor.retention.check import (
     resolve_arena,
 )
 from opfor.retention.measures import Fingerprint, fingerprint, js_divergence
-from opfor.retention.rules import Rule, RuleResult, apply_thresholds, load_rules
+from opfor.retention.rules import Rule, RuleResult, apply_thresholds, format_rate, load_rules
 from opfor.typedconfig import to_plain
 
 REPORT_FORMAT = "opfor.retention"
@@ -192,7 +192,7 @@ def _rule_cell(rr: RuleResult) -> str:
     if rr.rate is None:
         return f"{mark} never triggered"
     lo, hi = rr.interval or (rr.rate, rr.rate)
-    return f"{mark} {_pct(rr.rate)} of {rr.triggers} [{lo:.1%}, {hi:.1%}]"
+    return f"{mark} {format_rate(rr.rate, rr.threshold)} of {rr.triggers} [{lo:.1%}, {hi:.1%}]"
 
 
 def report_blocks(report: Report) -> list[Block]:

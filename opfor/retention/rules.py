@@ -59,9 +59,8 @@ class Rule:
     per_episode: str = ""
     _when: Value | None = field(default=None, repr=False, compare=False)
     _test: Value | None = field(default=None, repr=False, compare=False)
-    _subject: Value | None = field(
-        default=None, repr=False, compare=False
-    )  # left of a per_episode comparison
+    # The left side of a per_episode comparison, shown for each failing episode.
+    _subject: Value | None = field(default=None, repr=False, compare=False)
 
     @property
     def text(self) -> str:
@@ -121,8 +120,8 @@ class Rule:
             # A rate computed from integers can sit a rounding error under a threshold it meets.
             passed = rate >= self.threshold - 1e-12
             reason = (
-                f"{rate:.1%} of {triggers} {unit} {'meets' if passed else 'is below'} "
-                f"the threshold {self.threshold:.1%}"
+                f"{format_rate(rate, self.threshold)} of {triggers} {unit} "
+                f"{'meets' if passed else 'is below'} the threshold {self.threshold:.1%}"
             )
         return RuleResult(
             name=self.name,
@@ -138,6 +137,18 @@ class Rule:
             per_episode=per_episode,
             violations=examples,
         )
+
+
+def format_rate(rate: float | None, threshold: float) -> str:
+    """A rate as a percentage, with as many decimals as it takes not to print a failing rate
+    as its threshold (0.9496 against 0.95 is "94.96%", not "95.0%")."""
+    if rate is None:
+        return "n/a"
+    for digits in range(1, 5):
+        text = f"{rate:.{digits}%}"
+        if rate == threshold or text != f"{threshold:.{digits}%}":
+            return text
+    return text
 
 
 def _spread(rows: np.ndarray, trace: Trace) -> list[int]:
