@@ -10,7 +10,6 @@ agreement -- one call per evaluation point of a training run.
 
 from __future__ import annotations
 
-import importlib.util
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -58,11 +57,7 @@ def load_source(spec: Source | Behavior | Agent | str | Path, name: str | None =
 
 
 def _load_run(path: Path, name: str | None) -> Source:
-    if importlib.util.find_spec("opfor.policies") is None:
-        raise OpforError(
-            Diagnostic(Location(str(path)), "is a directory, but this opfor has no policies (opfor.policies)")
-        )
-    from opfor.policies import PolicyAgent, load_run
+    from opfor.policies import PolicyAgent, load_run  # torch: only when a policy is checked
 
     run = load_run(path)
     return Source(

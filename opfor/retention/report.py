@@ -23,6 +23,7 @@ from typing import Any
 from opfor import __version__
 from opfor.arena import ArenaConfig
 from opfor.behavior import Behavior
+from opfor.errors import OpforError
 from opfor.evaluate import Agent
 from opfor.retention import plots
 from opfor.retention.check import (
@@ -459,8 +460,6 @@ def write_report(report: Report, out: str | Path) -> dict[str, Path]:
     Every file is written through a temporary file and a rename; retention.json comes last, so a
     directory with a retention.json newer than its reports holds one complete report.
     """
-    from opfor.errors import OpforError
-
     out = Path(out)
     if out.exists() and not out.is_dir():
         raise OpforError(f"{out}: --out must be a directory, and this is a file")

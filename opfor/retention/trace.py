@@ -76,7 +76,7 @@ def step_columns(percept_names: tuple[str, ...]) -> dict[str, str]:
     }
 
 
-@dataclass
+@dataclass(eq=False)
 class Trace:
     """All decisions of a rollout as columns; see the module docstring."""
 
