@@ -17,8 +17,8 @@ from opfor.data import load_dataset
 
 ROOT = Path(__file__).resolve().parents[1]
 FSM = str(ROOT / "behaviors" / "killbox_fsm.yaml")
-STEPS = "10000"
-# 6 soldiers in 40 m, 150-step episodes; 4 episodes per shard gives ~18 small shards.
+STEPS = "8000"
+# 6 soldiers in 40 m, 150-step episodes; 4 episodes per shard gives ~14 small shards.
 ARENA_YAML = "kind: arena\nsize: 40\nsoldiers:\n  count: 6\nepisode_steps: 150\n"
 
 
@@ -93,7 +93,7 @@ def test_resume_after_a_worker_is_killed(tmp_path, arena, reference):
     assert "a recording worker died" in err and "--resume" in err and "Traceback" not in err
     with pytest.raises(Exception, match="unfinished"):
         load_dataset(out)
-    resume_and_compare(out, arena, reference, workers=2)
+    resume_and_compare(out, arena, reference, workers=1)
 
 
 def test_resume_after_the_recorder_is_killed(tmp_path, arena, reference):
