@@ -13,7 +13,7 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from opfor.cli_authoring import add_arena_option, check_episodes, load_checked_behavior
+from opfor.cli_authoring import check_episodes, load_checked_behavior
 from opfor.retention.rules import format_rate, parse_retain
 
 EXIT_RULE_FAILED = 3
@@ -50,7 +50,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         metavar="RULE>=X",
         help="override a rule's threshold, e.g. reload-on-forward>=0.99 (repeatable)",
     )
-    add_arena_option(p)
+    p.add_argument(
+        "--arena",
+        metavar="PATH",
+        help="arena YAML (default: the arena the policy run was made for, else the built-in kill-box)",
+    )
     p.set_defaults(func=cmd_retention)
 
 
