@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import random
 import textwrap
 from pathlib import Path
 
@@ -608,3 +609,46 @@ KINDS = (
     "set",
     "subtree",
 )
+
+
+def test_no_mangling_of_the_shipped_tree_gets_past_the_validator_as_a_traceback(tmp_path):
+    """Mangled copies of the reference tree (values swapped for lists, maps, numbers, nothing;
+    keys for other kinds' keys; lines dropped and duplicated) give located errors, never a crash."""
+    lines = Path(BT).read_text().splitlines()
+    values = ["- x", "[a, b]", "{x: 1}", "3", "-1", "2.5", "null", "true", "''", "forever", "fire", "x y"]
+    keys = ["sequence", "selector", "parallel", "repeat", "child", "children", "action", "set", "subtree"]
+    keys += [
+        "include",
+        "name",
+        "until",
+        "policy",
+        "memory",
+        "times",
+        "steps",
+        "blackboard",
+        "subtrees",
+        "root",
+    ]
+    rng = random.Random(0)
+    path = tmp_path / "mangled.yaml"
+    for _ in range(250):
+        mangled = list(lines)
+        for _ in range(rng.randint(1, 3)):
+            i = rng.randrange(len(mangled))
+            line, r = mangled[i], rng.random()
+            if r < 0.2:
+                del mangled[i]
+            elif r < 0.3:
+                mangled.insert(i, rng.choice(mangled))
+            elif ":" in line:
+                k = line.index(":")
+                if r < 0.65:
+                    mangled[i] = f"{line[: k + 1]} {rng.choice(values)}"
+                else:
+                    key = line[:k].lstrip(" -")
+                    mangled[i] = line[: k - len(key)] + rng.choice(keys) + line[k:]
+        path.write_text("\n".join(mangled))
+        try:
+            load_behavior(path, VOCABULARY)
+        except OpforError as exc:
+            assert all(d.location is not None for d in exc.diagnostics)

@@ -503,14 +503,16 @@ class TreeBuilder:
             if assigned is not None:
                 spec.params["assigns"], spec.params["texts"] = assigned
         elif kind == "subtree":
-            if value not in self.subtree_raw:
+            if not isinstance(value, str):
+                self.diags.error(raw.value_loc("subtree"), f"'subtree' takes a subtree's name, got {value!r}")
+            elif value not in self.subtree_raw:
                 names = ", ".join(self.subtree_raw) or "none defined"
                 self.diags.error(
                     raw.value_loc("subtree"),
                     f"unknown subtree '{value}'{did_you_mean(str(value), self.subtree_raw)}; "
                     f"subtrees are: {names}",
                 )
-            spec.params["target"] = value
+            spec.params["target"] = value if isinstance(value, str) else None
         else:
             index = self.vocab.action_index(value) if isinstance(value, str) else None
             if index is None:
