@@ -54,10 +54,14 @@ def _series(name: str, panes: Sequence[Pane], key: str) -> rrb.TimeSeriesView:
     )
 
 
-def _side_views(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
-    views: list[rrb.View | rrb.Container] = [
-        _series("return", panes, "return"),
-        rrb.Horizontal(_series("reward", panes, "reward"), _series("rounds in the magazine", panes, "ammo")),
+def _plots(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
+    """The return/reward/rounds tabs, the state lanes and (for policies) the action distribution."""
+    plots: list[rrb.View | rrb.Container] = [
+        rrb.Tabs(
+            _series("return", panes, "return"),
+            _series("reward", panes, "reward"),
+            _series("rounds in the magazine", panes, "ammo"),
+        ),
         rrb.StateTimelineView(
             name="state and action" if any(p.has_labels for p in panes) else "action",
             contents=[f"{p.prefix}/behavior/**" for p in panes],
@@ -65,40 +69,42 @@ def _side_views(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
     ]
     probs = [p for p in panes if p.has_action_probs]
     if probs:
-        views.append(
-            rrb.Horizontal(
+        plots.append(
+            rrb.Tabs(
                 *(
-                    rrb.BarChartView(
-                        name=f"{p.title}: action probabilities", origin=f"{p.prefix}/policy/action_probs"
+                    rrb.TimeSeriesView(
+                        name=f"{p.title}: action probabilities", origin=f"{p.prefix}/policy/probs"
                     )
                     for p in probs
                 ),
                 *(
-                    rrb.TimeSeriesView(name=f"{p.title}: probabilities", origin=f"{p.prefix}/policy/probs")
+                    rrb.BarChartView(name=f"{p.title}: this step", origin=f"{p.prefix}/policy/action_probs")
                     for p in probs
                 ),
             )
         )
-    logs = [
+    return plots
+
+
+def _logs(panes: Sequence[Pane]) -> list[rrb.TextLogView]:
+    return [
         rrb.TextLogView(name=f"{p.title}: events", origin=f"{p.prefix}/events", columns=_LOG_COLUMNS)
         for p in panes
     ]
-    views.append(logs[0] if len(logs) == 1 else rrb.Horizontal(*logs))
-    return views
 
 
 def make_blueprint(panes: Sequence[Pane], arena: ArenaConfig) -> rrb.Blueprint:
-    """One arena on the left and the plots on the right; two arenas side by side above the plots."""
+    """One arena left of its plots and log; two arenas side by side above shared plots and both logs."""
     arenas = [_arena_view(p, arena) for p in panes]
-    side = _side_views(panes)
+    plots, logs = _plots(panes), _logs(panes)
     if len(panes) == 1:
-        shares = [3.0, 2.0, 1.5] + ([1.5] if panes[0].has_action_probs else []) + [2.0]
-        layout = rrb.Horizontal(arenas[0], rrb.Vertical(*side, row_shares=shares), column_shares=[3, 2])
+        shares = [3.0, 2.0] + ([2.0] if panes[0].has_action_probs else []) + [3.0]
+        layout = rrb.Horizontal(
+            arenas[0], rrb.Vertical(*plots, *logs, row_shares=shares), column_shares=[3, 2]
+        )
     else:
         layout = rrb.Vertical(
-            rrb.Horizontal(*arenas),
-            rrb.Horizontal(rrb.Vertical(*side[:-1]), side[-1], column_shares=[1, 1]),
-            row_shares=[3, 2],
+            rrb.Horizontal(*arenas), rrb.Horizontal(*plots), rrb.Horizontal(*logs), row_shares=[5, 2, 2]
         )
     return rrb.Blueprint(
         layout,
