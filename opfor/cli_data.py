@@ -10,6 +10,7 @@ from rich.console import Console
 from rich.table import Table
 
 from opfor.cli_authoring import add_arena_option, load_checked_behavior
+from opfor.cli_inspect import add_rerun_options, check_rerun_options, log_recording
 from opfor.data import dataset_info, export_minari, load_dataset, record_dataset, split_dataset
 
 
@@ -38,6 +39,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         "--shard-episodes", type=int, default=None, help="episodes per shard (default: about 50k steps)"
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_rerun_options(p)
     p.set_defaults(func=cmd_record)
 
     ds = sub.add_parser("dataset", help="inspect, re-split or export a recorded dataset")
@@ -63,6 +65,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_record(args: argparse.Namespace) -> int:
     """Record a dataset and print what was written."""
+    check_rerun_options(args)
     load_checked_behavior(args.behavior)  # prints the behavior's warnings before the bar starts
     out = record_dataset(
         args.behavior,
@@ -91,6 +94,7 @@ def cmd_record(args: argparse.Namespace) -> int:
             f"recorded {timing['steps_recorded']} steps in {timing['wall_s']:.1f} s "
             f"({timing['steps_per_s']:,.0f} steps/s, {timing['workers']} workers)"
         )
+    log_recording(args, out, ds.num_episodes)
     return 0
 
 

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 import sys
+from pathlib import Path
 
 from opfor.cli_authoring import add_arena_option, print_results
-from opfor.errors import Diagnostic
-from opfor.inspect import inspect_sources
+from opfor.errors import Diagnostic, OpforError
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -42,6 +42,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Log the sources, print each one's episode table, and say where the recording went."""
+    from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
+
     warnings: list[Diagnostic] = []
     try:
         done = inspect_sources(
@@ -66,3 +68,42 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     if done.spawned:
         print("streamed into the rerun viewer")
     return 0
+
+
+def add_rerun_options(parser: argparse.ArgumentParser) -> None:
+    """``--rerun FILE.rrd`` and ``--rerun-episodes K``, for ``opfor record``."""
+    parser.add_argument(
+        "--rerun",
+        metavar="FILE.rrd",
+        help="after recording, replay the first episodes from the dataset into this rerun file",
+    )
+    parser.add_argument(
+        "--rerun-episodes", type=int, default=1, metavar="K", help="episodes --rerun logs (default 1)"
+    )
+
+
+def check_rerun_options(args: argparse.Namespace) -> None:
+    """Refuse bad ``--rerun`` options before a long recording starts, not after it."""
+    if args.rerun is None:
+        return
+    if Path(args.rerun).suffix != ".rrd":
+        raise OpforError(f"--rerun {args.rerun}: a rerun recording is written as an .rrd file")
+    if args.rerun_episodes < 1:
+        raise OpforError(f"--rerun-episodes must be at least 1, got {args.rerun_episodes}")
+
+
+def log_recording(args: argparse.Namespace, dataset: str | Path, num_episodes: int) -> None:
+    """With ``--rerun``, replay the dataset's first ``--rerun-episodes`` episodes into that file.
+
+    The replay re-simulates each episode from its seed with the recorded actions and checks every
+    stored observation, so the file shows exactly what was recorded, and the recording pays nothing.
+    """
+    if args.rerun is None:
+        return
+    from opfor.inspect import inspect_sources
+
+    k = min(args.rerun_episodes, num_episodes)
+    inspect_sources(dataset, episodes=k, out=args.rerun)
+    print(
+        f"wrote {args.rerun}: the first {k} episodes, replayed and checked; open it with: rerun {args.rerun}"
+    )

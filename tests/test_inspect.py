@@ -332,3 +332,29 @@ def test_rollout_without_inspection_never_loads_rerun(fsm_path):
         assert "rerun" not in sys.modules, "stepping loaded rerun"
         """)
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_record_rerun_logs_the_first_episodes(fsm_path, arena, tmp_path, capsys):
+    arena_file = _arena_file(tmp_path, arena)
+    out = tmp_path / "first.rrd"
+    argv = [
+        "record",
+        str(fsm_path),
+        "--out",
+        str(tmp_path / "ds"),
+        "--arena",
+        str(arena_file),
+        "--steps",
+        "300",
+    ]
+    assert main([*argv, "--workers", "1", "--no-progress", "--rerun", str(out), "--rerun-episodes", "2"]) == 0
+    rows, _ = read_rrd(out)
+    assert [s for s, _ in texts(rows["/a/events"], "episode end:")] == [100, 100 + frame_stride(arena)]
+    assert "the first 2 episodes, replayed and checked" in capsys.readouterr().out
+    # Bad options are refused before anything is recorded.
+    bad = tmp_path / "never"
+    assert main(["record", str(fsm_path), "--out", str(bad), "--rerun", str(tmp_path / "x.txt")]) == 1
+    assert (
+        main(["record", str(fsm_path), "--out", str(bad), "--rerun", str(out), "--rerun-episodes", "0"]) == 1
+    )
+    assert not bad.exists()
