@@ -75,6 +75,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if exc.hint:
             print(f"hint: {exc.hint}", file=sys.stderr)
         return EXIT_USER_ERROR
+    except BrokenPipeError:
+        # `opfor show ... | head`: the reader left; say nothing more and keep the pipe closed.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return EXIT_OK
     except KeyboardInterrupt:
         print(
             "interrupted; finished work is kept (rerun with --resume where the command offers it)",
