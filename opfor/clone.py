@@ -9,11 +9,15 @@ padding rule the policy acts with), so the observations are never copied into me
   steps 0..t under causal attention), each step labelled once per epoch. Windows start on a
   stride-``frames`` grid with a random phase per episode and epoch; padding slots carry no label.
 - **Value head.** Fitted by MSE to the discounted return-to-go of the recorded rewards
-  (``gamma``), weighted by ``value_coef``, so PPO starts from a critic that knows the task.
-  Returns are cut at an episode's end (truncated episodes are not bootstrapped).
+  (``gamma``), weighted by ``value_coef``, so PPO starts from a critic that knows the task. Its
+  gradient stops at the shared base, which learns from the actions alone (the regression of
+  noisy returns through the base cost accuracy). Returns are cut at an episode's end
+  (truncated episodes are not bootstrapped).
 - **Accuracy** is always measured the way the policy acts: the window ending at each step, the
   prediction of its last position. ``test_accuracy`` covers every step of the held-out test
   episodes (the paper's Table 4); ``train_accuracy`` a seeded sample of as many train steps.
+  After each epoch a fixed sample of ``eval_steps`` test steps is scored (a transformer scores
+  a whole window per step, which costs more than training on it).
 - Per-epoch checkpoints (``RUN/checkpoint.pt``) make an interrupted clone resumable; TensorBoard
   logs go to ``RUN/tb``.
 """
@@ -66,6 +70,11 @@ class CloneConfig:
     value_coef: float = field(0.5, "weight of the value loss beside the cross-entropy", min=0.0)
     seed: int = field(0, "seeds the initial weights and the order of the batches")
     eval_batch_size: int = field(2048, "windows per forward pass when measuring accuracy", min=1)
+    eval_steps: int = field(
+        20_000,
+        "test steps scored after each epoch (a fixed sample; 0: all); the final score uses all",
+        min=0,
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
@@ -181,7 +190,9 @@ def batch_loss(
     policy: OpforPolicy, batch: Batch, value_coef: float
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions)."""
-    logits, values = policy.sequence_outputs(batch.windows)
+    # The base learns from the actions alone: the returns of a noisy reward are mostly
+    # unpredictable, and their regression gradient, flowing into the base, cost accuracy.
+    logits, values = policy.sequence_outputs(batch.windows, value_through_base=False)
     m = batch.mask
     logits, values, actions, returns = logits[m], values[m], batch.actions[m], batch.returns[m]
     ce = F.cross_entropy(logits, actions)
@@ -290,6 +301,13 @@ def clone(
     per_epoch = _batches_per_epoch(source, train_rows, sequence, cfg)
     total, warmup = per_epoch * cfg.epochs, max(1, round(cfg.warmup * per_epoch * cfg.epochs))
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: _lr_factor(s, total, warmup))
+    sample_rng = np.random.default_rng([cfg.seed, 0x7E57])
+    epoch_test_rows = test_rows
+    if 0 < cfg.eval_steps < len(test_rows):
+        epoch_test_rows = np.sort(sample_rng.choice(test_rows, size=cfg.eval_steps, replace=False))
+    train_sample = np.sort(
+        sample_rng.choice(train_rows, size=min(len(test_rows), len(train_rows)), replace=False)
+    )
     history: list[dict[str, Any]] = []
     start_epoch, seconds = 0, 0.0
     if checkpoint is not None:
@@ -317,11 +335,8 @@ def clone(
                 global_step=epoch * per_epoch,
             )
             train_seconds = time.perf_counter() - t0
-            test_acc = float(
-                (
-                    predict_actions(net, source, test_rows, cfg.eval_batch_size) == source.actions[test_rows]
-                ).mean()
-            )
+            predicted = predict_actions(net, source, epoch_test_rows, cfg.eval_batch_size)
+            test_acc = float((predicted == source.actions[epoch_test_rows]).mean())
             seconds += time.perf_counter() - t0
             row = {
                 "epoch": epoch + 1,
@@ -335,8 +350,6 @@ def clone(
             writer.add_scalar("train/epoch_accuracy", stats["train_accuracy"], epoch + 1)
             writer.flush()
             bar.epoch_done(row)
-            if on_epoch is not None:
-                on_epoch(row)
             _save_checkpoint(
                 out,
                 {
@@ -349,12 +362,12 @@ def clone(
                     "scheduler": scheduler.state_dict(),
                 },
             )
+            if on_epoch is not None:
+                on_epoch(row)
     finally:
         bar.close()
         writer.close()
 
-    rng = np.random.default_rng([cfg.seed, 0x7E57])
-    train_sample = np.sort(rng.choice(train_rows, size=min(len(test_rows), len(train_rows)), replace=False))
     names = (dataset.label_names, dataset.action_names)
     test = accuracy_report(net, source, test_rows, cfg.eval_batch_size, *names)
     train = accuracy_report(net, source, train_sample, cfg.eval_batch_size, *names)

@@ -67,6 +67,13 @@ class GPT2Base(BaseFeaturesExtractor):
         config._attn_implementation = "eager"
         self.embed = nn.Linear(obs_dim, embed)
         self.transformer = GPT2Model(config)
+        self.init_embedding()
+
+    def init_embedding(self) -> None:
+        """GPT-2's own embedding init, N(0, initializer_range): observation and position embeddings
+        start at one scale, so that attention can tell positions apart (which counting needs)."""
+        nn.init.normal_(self.embed.weight, std=self.transformer.config.initializer_range)
+        nn.init.zeros_(self.embed.bias)
 
     def forward_sequence(self, observations: torch.Tensor) -> torch.Tensor:
         """Hidden state at every position of the window (position t attends to 0..t)."""

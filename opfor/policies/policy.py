@@ -26,7 +26,7 @@ from opfor.policies.networks import GPT2Base, MlpBase
 from opfor.typedconfig import field
 
 KINDS = ("mlp", "mlp-fs", "gpt2")
-DEFAULT_FRAMES = {"mlp": 1, "mlp-fs": 4, "gpt2": 16}
+DEFAULT_FRAMES = {"mlp": 1, "mlp-fs": 16, "gpt2": 16}
 """Window length when none is given: the MLP sees one observation; see docs/cloning.md for the others."""
 
 
@@ -120,6 +120,9 @@ class OpforPolicy(ActorCriticPolicy):
             normalize_images=False,
             **kwargs,
         )
+        if isinstance(self.features_extractor, GPT2Base):
+            # SB3's orthogonal init (gain sqrt 2) just overwrote the embedding.
+            self.features_extractor.init_embedding()
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
@@ -135,14 +138,18 @@ class OpforPolicy(ActorCriticPolicy):
         data["policy_config"] = self.policy_config.to_dict()
         return data
 
-    def sequence_outputs(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def sequence_outputs(
+        self, windows: torch.Tensor, value_through_base: bool = True
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """Action logits ``(B, T, A)`` and values ``(B, T)`` at every position of the windows.
 
         For the MLP kinds T is 1 (the prediction for the window's last step); for gpt2 position
         t predicts step t from steps 0..t, the same computation the acting pass does at T-1.
+        Without ``value_through_base`` the value's gradient stops at the base's features.
         """
         features = self.features_extractor.forward_sequence(windows.float())
-        latent_pi, latent_vf = self.mlp_extractor(features)
+        latent_pi = self.mlp_extractor.forward_actor(features)
+        latent_vf = self.mlp_extractor.forward_critic(features if value_through_base else features.detach())
         return self.action_net(latent_pi), self.value_net(latent_vf).squeeze(-1)
 
     def logits_and_values(self, windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:

@@ -32,6 +32,8 @@ from opfor.policies.policy import OpforPolicy, PolicyConfig, build_policy
 from opfor.typedconfig import to_plain
 
 RUN_FORMAT, POLICY_FORMAT, FORMAT_VERSION = "opfor.run", "opfor.policy", 1
+# SB3 also names the one shared base pi_/vf_features_extractor; the weights are stored once.
+_BASE_ALIASES = ("pi_features_extractor.", "vf_features_extractor.")
 WINDOW_DOC = (
     "float32 (frames, obs_dim), oldest observation first, the current one last; "
     "slots before the episode's first observation are zeros"
@@ -183,7 +185,7 @@ def save_run(
     hyperparameters); without it a PPO model with default hyperparameters is built around
     ``policy``. ``run.json`` is written last: a dir with a run.json is complete.
     """
-    from safetensors.torch import save_model
+    from safetensors.torch import save_file
     from stable_baselines3 import PPO
 
     out = Path(out)
@@ -193,8 +195,8 @@ def save_run(
     check_spaces(arena, obs_dim, int(policy.action_space.n), "the policy", str(out))
 
     tmp = out / "policy.safetensors.tmp"
-    # save_model stores the shared base once (SB3 also names it pi_/vf_features_extractor).
-    save_model(policy, str(tmp), metadata={"format": POLICY_FORMAT})
+    state = {k: v.contiguous() for k, v in policy.state_dict().items() if not k.startswith(_BASE_ALIASES)}
+    save_file(state, str(tmp), metadata={"format": POLICY_FORMAT})
     os.replace(tmp, out / "policy.safetensors")
     write_json_atomic(
         out / "policy.json",
@@ -235,7 +237,7 @@ def save_run(
 def load_run(path: str | Path) -> Run:
     """Load a run dir through its safetensors weights (no pickle); OpforError if it is not one."""
     from safetensors import SafetensorError
-    from safetensors.torch import load_model
+    from safetensors.torch import load_file
 
     path = Path(path)
     if not path.is_dir() or not (path / "run.json").is_file():
@@ -255,9 +257,11 @@ def load_run(path: str | Path) -> Run:
         PolicyConfig.from_dict(desc["policy"]), observation_space(arena), spaces.Discrete(len(ACTIONS))
     )
     try:
-        missing, unexpected = load_model(policy, str(path / "policy.safetensors"), strict=False)
+        state = load_file(str(path / "policy.safetensors"))
+        missing, unexpected = policy.load_state_dict(state, strict=False)
     except (OSError, SafetensorError, RuntimeError) as exc:
         raise OpforError(f"{path / 'policy.safetensors'}: cannot load the weights: {exc}") from None
+    missing = [k for k in missing if not k.startswith(_BASE_ALIASES)]
     if missing or unexpected:
         raise OpforError(
             f"{path / 'policy.safetensors'}: weights do not fit policy.json "
