@@ -304,8 +304,12 @@ def test_policy_logs_action_probabilities(arena, tmp_path):
     assert static["/a/policy/probs"]["SeriesLines:names"] == list(VOCABULARY.actions)
 
 
-def test_cli_refuses_bad_input_with_a_message(fsm_path, tmp_path, capsys):
+def test_cli_refuses_bad_input_with_a_message(fsm_path, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    monkeypatch.setattr(sys, "platform", "linux")
     cases = [
+        (["inspect", str(fsm_path), "--spawn"], "--spawn: "),
         (["inspect", str(tmp_path / "nope.yaml")], "no such file or directory"),
         (["inspect", str(fsm_path), "--out", str(tmp_path / "x.txt")], "written as an .rrd file"),
         (

@@ -70,13 +70,20 @@ def rerun_executable() -> str | None:
     return str(beside) if beside.is_file() else shutil.which("rerun")
 
 
+def viewer_problem() -> str | None:
+    """Why a native viewer cannot open here (no rerun executable, no display), or None."""
+    if rerun_executable() is None:
+        return "the rerun viewer is not installed here"
+    if sys.platform.startswith("linux") and not (
+        os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+    ):
+        return "there is no display here (DISPLAY and WAYLAND_DISPLAY are unset)"
+    return None
+
+
 def can_spawn_viewer() -> bool:
     """Whether a native viewer can open here: the rerun executable and, on Linux, a display."""
-    if rerun_executable() is None:
-        return False
-    if sys.platform.startswith("linux"):
-        return bool(os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY"))
-    return True
+    return viewer_problem() is None
 
 
 def default_out(sources: list[str | Path]) -> Path:
@@ -94,16 +101,12 @@ class _Recording:
         self.rec.set_log_time_enabled(False)
         sinks = []
         if spawn:
-            exe = rerun_executable()
-            if exe is None:
-                raise OpforError(
-                    "--spawn: the rerun viewer is not installed here", hint="write a file with --out FILE.rrd"
-                )
+            problem = viewer_problem()
+            if problem is not None:
+                raise OpforError(f"--spawn: {problem}", hint="write a file with --out FILE.rrd")
             try:
-                rr.spawn(connect=False, executable_path=exe, recording=self.rec)
-            except (
-                Exception
-            ) as exc:  # the viewer is another program: any failure to start is the user's setup
+                rr.spawn(connect=False, executable_path=rerun_executable(), recording=self.rec)
+            except Exception as exc:  # another program failing to start is the user's setup, not a bug
                 raise OpforError(
                     f"--spawn: cannot start the rerun viewer: {exc}", hint="write a file with --out FILE.rrd"
                 ) from None
@@ -115,14 +118,21 @@ class _Recording:
         self.rec.send_recording_name(title)
 
     def close(self, ok: bool) -> None:
-        self.rec.flush()
+        """Flush every sink; keep the file only if everything was logged (``ok``)."""
+        try:
+            self.rec.flush()
+            lost = None
+        except RuntimeError as exc:  # rerun raises this when the viewer never connected or went away
+            lost = exc
         self.rec.disconnect()
-        if self.tmp is None:
-            return
-        if ok:
-            os.replace(self.tmp, self.out)
-        else:
-            self.tmp.unlink(missing_ok=True)
+        if self.tmp is not None:
+            if ok:
+                os.replace(self.tmp, self.out)
+            else:
+                self.tmp.unlink(missing_ok=True)
+        if lost is not None and ok:
+            kept = f"; {self.out} was written" if self.out is not None else ""
+            raise OpforError(f"the rerun viewer did not receive the recording: {lost}{kept}")
 
 
 def inspect_sources(

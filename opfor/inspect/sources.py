@@ -9,6 +9,7 @@ one (the env is deterministic, bit for bit), so what the viewer shows is what wa
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ from opfor.errors import Diagnostic, Location, OpforError
 from opfor.evaluate import Agent, BehaviorAgent
 
 
-class Source:
+class Source(ABC):
     """One thing to watch. ``arena`` is the arena it is bound to (a run's, a dataset's) or None."""
 
     kind: str
@@ -29,9 +30,9 @@ class Source:
     labels: tuple[str, ...] = ()
     has_action_probs = False
 
+    @abstractmethod
     def agent_for(self, episode: int) -> Agent:
         """The agent that plays episode ``episode`` (the same one for every episode, except replays)."""
-        raise NotImplementedError
 
     def label(self) -> str | None:
         """The label after the last decision (state name or tree path), or None."""
@@ -47,9 +48,11 @@ class Source:
 
     def check_step(self, reward: float, events: int) -> None:
         """Called after each decision with its reward and ``last_events`` (replays check them)."""
+        return None
 
     def end_episode(self, steps: int, final_obs: np.ndarray) -> None:
         """Called after each episode with its length and last observation (replays check them)."""
+        return None
 
 
 class BehaviorSource(Source):
