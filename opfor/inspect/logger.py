@@ -218,7 +218,10 @@ class ArenaLogger:
 
     # -- an episode --------------------------------------------------------------------------------
     def start_episode(self, env: KillBoxEnv, obs: np.ndarray, slot: int, episode: int, seed: int) -> None:
-        """Log the reset state of episode ``episode`` (seed ``seed``) as frame 0 of timeline slot ``slot``."""
+        """Begin episode ``episode`` (reset with ``seed``) in timeline slot ``slot``: soldiers, a log line.
+
+        Call it right after ``env.reset``: the pose read here is where decision 0 is drawn.
+        """
         previous, self._slot, self._t = self._slot, slot, 0
         self._at(0)
         if previous is not None:

@@ -1,8 +1,9 @@
 """Play one or two sources on the same seeds and log them into one rerun recording (file or viewer).
 
-The loop is the rollout of :func:`opfor.evaluate.rollout` with two additions the logger needs:
-the reset state (where the agent stands before its first decision) and the last observation of
-each episode, and episodes that start at any index (a dataset's ``--episode K``).
+The loop is the rollout of :func:`opfor.evaluate.rollout` plus what inspection needs and a step
+hook cannot give: the reset state (where the agent stands for its first decision), each episode's
+last observation, a replay's checks after each step, and episodes that start at any index (a
+dataset's ``--episode K``).
 """
 
 from __future__ import annotations
