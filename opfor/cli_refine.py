@@ -28,6 +28,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--checkpoint-every", "checkpoint_every"),
     ("--select", "select"),
     ("--lr", "ppo.learning_rate"),
+    ("--anneal-lr", "ppo.anneal_lr"),
     ("--n-steps", "ppo.n_steps"),
     ("--batch-size", "ppo.batch_size"),
     ("--n-epochs", "ppo.n_epochs"),
@@ -172,12 +173,8 @@ def cmd_refine(args: argparse.Namespace) -> int:
     if args.json:
         from opfor.cli import print_json
 
-        print_json(
-            {
-                k: m[k]
-                for k in ("selection", "test", "test_retention", "reference", "start", "steps", "seconds")
-            }
-        )
+        keys = ("selection", "test", "test_other_mode", "reference", "start", "steps", "seconds")
+        print_json({k: m[k] for k in keys})
     else:
         print_summary(m, str(run.path))
     gated = bool(m["selection"]["requirements"])
@@ -201,7 +198,9 @@ def print_summary(m: dict[str, Any], path: str) -> None:
             *(f"{s[k]:.1f}" for k in ("kills", "friendly_kills", "wall_hits")),
         )
 
-    row(f"refined ({m['policy']}, step {m['selection']['steps']:,})", test)
+    where = f"{m['policy']}, step {m['selection']['steps']:,}"
+    for t in (test, m["test_other_mode"]):
+        row(f"refined ({where}, {'argmax' if t['deterministic'] else 'sampled'})", t)
     if m.get("reference"):
         row(f"behavior {m['reference']['behavior']}", m["reference"])
     console = Console(width=None if sys.stdout.isatty() else 120)

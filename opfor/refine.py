@@ -290,7 +290,8 @@ class _Refinement:
         model = RefinePPO(
             OpforPolicy,
             env,
-            learning_rate=p.learning_rate,
+            # SB3 calls a schedule with the fraction of the run left; resumed runs keep their place.
+            learning_rate=(lambda left: p.learning_rate * left) if p.anneal_lr else p.learning_rate,
             n_steps=p.n_steps,
             batch_size=p.batch_size,
             n_epochs=p.n_epochs,
@@ -476,11 +477,23 @@ class _Refinement:
         load_model(model.policy, str(self.ckpt_dir / selection.point.checkpoint))
         model.policy.set_training_mode(False)
 
-        e = cfg.eval
-        test_eval = Evaluator(
-            plan.arena, e.final_episodes, e.final_seed, plan.behavior, plan.rules, e.deterministic
-        )
-        test, test_rules = test_eval(model.policy, self.out)
+        # The test in the evaluation mode the run selected with, and in the other mode beside it:
+        # PPO optimises the sampled policy; the most probable action is what 'opfor eval' scores.
+        tests = {}
+        for deterministic in (cfg.eval.deterministic, not cfg.eval.deterministic):
+            e = cfg.eval
+            test_eval = Evaluator(
+                plan.arena, e.final_episodes, e.final_seed, plan.behavior, plan.rules, deterministic
+            )
+            summary, rules = test_eval(model.policy, self.out)
+            tests[deterministic] = {
+                "episodes": e.final_episodes,
+                "seed": e.final_seed,
+                "deterministic": deterministic,
+                **summary,
+                "retention": rules,
+            }
+        test = tests[cfg.eval.deterministic]
         reference = None
         if plan.behavior is not None:
             fresh = load_behavior(plan.behavior.source, VOCABULARY)
@@ -499,8 +512,9 @@ class _Refinement:
             "seconds": train_seconds,
             "steps_per_s": model.num_timesteps / max(1e-9, train_seconds),
             "selection": {**selection.to_json(), "select": cfg.select, "requirements": cfg.retain.rules},
-            "test": {"episodes": cfg.eval.final_episodes, "seed": cfg.eval.final_seed, **test},
-            "test_retention": test_rules,
+            "test": test,
+            "test_retention": test["retention"],
+            "test_other_mode": tests[not cfg.eval.deterministic],
             "start": {"steps": start.steps, **start.summary},
             "reference": reference,
             "evaluations": [{k: v for k, v in p.to_json().items() if k != "checkpoint"} for p in self.points],

@@ -276,6 +276,7 @@ def test_run_dir_outputs(tiny, tmp_path):
     m = json.loads((run.path / "metrics.json").read_text())
     assert m["made_by"] == "opfor refine" and m["source_run"] == str(tiny.good)
     assert m["test"]["episodes"] == 10 and m["reference"]["behavior"] == "killbox"
+    assert m["test"]["deterministic"] and not m["test_other_mode"]["deterministic"]
     assert m["selection"]["steps"] in (0, 2048)
     info = json.loads((run.path / "run.json").read_text())
     assert info["made_by"] == "opfor refine" and info["dataset"]["sha256"] == tiny.dataset.sha256
