@@ -39,6 +39,7 @@ from numba import njit
 from torch.nn import functional as F
 
 from opfor.arena import ArenaConfig
+from opfor.data import Dataset, load_dataset
 from opfor.errors import OpforError
 from opfor.policies import (
     OpforPolicy,
@@ -98,7 +99,7 @@ class WindowSource:
     step); observations are read from the shards' memory maps.
     """
 
-    def __init__(self, dataset, frames: int, gamma: float):
+    def __init__(self, dataset: Dataset, frames: int, gamma: float):
         self.dataset = dataset
         self.frames = frames
         self.offsets = dataset.offsets
@@ -235,7 +236,7 @@ def accuracy_report(
     }
 
 
-def check_dataset(dataset, arena: ArenaConfig | None = None) -> None:
+def check_dataset(dataset: Dataset, arena: ArenaConfig | None = None) -> None:
     """Refuse a dataset whose spaces do not fit its arena, or that was recorded in another arena."""
     obs = dataset.observation_space
     if len(obs.shape) != 1:
@@ -263,7 +264,7 @@ EpochHook = Callable[[dict[str, Any]], None]
 
 
 def clone(
-    dataset,
+    dataset: Dataset | str | Path,
     out: str | Path,
     policy: PolicyConfig | str = "mlp",
     config: CloneConfig | None = None,
@@ -274,8 +275,6 @@ def clone(
     on_epoch: EpochHook | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``."""
-    from opfor.data import load_dataset
-
     if isinstance(dataset, str | Path):
         dataset = load_dataset(dataset)
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
