@@ -1,7 +1,7 @@
 """The ``opfor`` command: a thin argparse front over the library's functions.
 
-Each stage contributes its subcommands through an ``add_commands(subparsers)`` function listed
-in :data:`COMMAND_MODULES`; every command is a function a user can also call from Python. User
+Each stage contributes its subcommands through an ``add_commands(subparsers)`` function of a
+module listed in :data:`COMMAND_MODULES`; every command is a function a user can also call from Python. User
 mistakes (:class:`~opfor.errors.OpforError`) print as ``FILE:LINE:COL: error: message`` and exit
 1; Ctrl-C exits 130; no traceback reaches the user unless ``OPFOR_DEBUG=1``.
 """
@@ -18,14 +18,16 @@ from pathlib import Path
 
 from opfor.errors import Diagnostic, OpforError
 
-COMMAND_MODULES = (
-    "opfor.cli_authoring",
-    "opfor.cli_retention",
-    "opfor.cli_data",
-    "opfor.cli_inspect",
-    "opfor.cli_policies",
-    "opfor.cli_refine",
-)
+# module -> the commands it adds. Only the module of the command being run is imported, so
+# `opfor validate` does not pay for torch or rerun; `opfor --help` imports them all.
+COMMAND_MODULES: dict[str, tuple[str, ...]] = {
+    "opfor.cli_authoring": ("validate", "run", "show"),
+    "opfor.cli_data": ("record", "dataset"),
+    "opfor.cli_policies": ("clone", "eval", "export"),
+    "opfor.cli_refine": ("refine",),
+    "opfor.cli_retention": ("retention",),
+    "opfor.cli_inspect": ("inspect",),
+}
 
 EXIT_OK, EXIT_USER_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 130
 
@@ -41,8 +43,8 @@ def print_json(data: object) -> None:
     print(json.dumps(data, indent=2, sort_keys=False))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The full parser, every stage's subcommands included."""
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The parser with ``command``'s subcommands, or every stage's when ``command`` is None."""
     parser = argparse.ArgumentParser(
         prog="opfor",
         description="Author OPFOR behaviors, clone them into neural policies, refine and audit them.",
@@ -51,8 +53,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"opfor {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMAND_MODULES:
-        importlib.import_module(name).add_commands(sub)
+    known = any(command in names for names in COMMAND_MODULES.values())
+    for name, names in COMMAND_MODULES.items():
+        if not known or command in names:
+            importlib.import_module(name).add_commands(sub)
     return parser
 
 
@@ -66,8 +70,9 @@ def existing_path(text: str) -> Path:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``opfor`` console script; returns the exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    command = next((a for a in argv if not a.startswith("-")), None)
+    args = build_parser(command).parse_args(argv)
     try:
         status = args.func(args)
     except OpforError as exc:

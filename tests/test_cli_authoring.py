@@ -90,3 +90,12 @@ def test_console_script_errors_have_no_traceback(tmp_path):
     assert proc.returncode == 1
     assert proc.stderr.strip() == f"{missing}: error: behavior file not found; check the path"
     assert "Traceback" not in proc.stderr
+
+
+def test_authoring_commands_do_not_import_torch_or_rerun():
+    code = (
+        "import sys; from opfor.cli import main; main(['validate', sys.argv[1]]); "
+        "assert 'torch' not in sys.modules and 'rerun' not in sys.modules, 'heavy import'"
+    )
+    proc = subprocess.run([sys.executable, "-c", code, FSM], capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
