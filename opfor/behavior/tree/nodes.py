@@ -335,7 +335,42 @@ class Composite(Node):
         return f"{self.kind}, memory" if self.memory else self.kind
 
 
-class Sequence(Composite):
+class _ReactiveComposite(Composite):
+    """Sequence and selector without memory: every tick from the first child.
+
+    They mirror each other: a sequence moves on past SUCCESS, a selector past FAILURE; the first
+    child returning anything else decides, and the child that was running, if another decides
+    now, is interrupted (py_trees' priority interrupt).
+    """
+
+    __slots__ = ()
+    proceed: int
+
+    def tick(self, ctx: list) -> int:
+        """Tick children in order until one does not return ``proceed``."""
+        proceed = self.proceed
+        for child, tick in self.pairs:
+            status = tick(ctx)
+            if status != proceed:
+                running = self.running
+                if running is not child:
+                    # Another child than last tick's running one decides: interrupt that one.
+                    if running is not None and running.status == RUNNING:
+                        running.halt()
+                    if status == RUNNING:
+                        self.running = child
+                    elif running is not None:
+                        self.running = None
+                elif status != RUNNING:
+                    self.running = None
+                self.status = status
+                return status
+        self.running = None
+        self.status = proceed
+        return proceed
+
+
+class Sequence(_ReactiveComposite):
     """Reactive sequence (``memory: false``): every tick from the first child; all must succeed.
 
     A child that fails or runs ends the tick's pass; the child that was running, if it is not
@@ -344,36 +379,15 @@ class Sequence(Composite):
 
     __slots__ = ()
     kind = "sequence"
-
-    def tick(self, ctx: list) -> int:
-        """Tick children in order until one does not succeed."""
-        for child, tick in self.pairs:
-            status = tick(ctx)
-            if status != SUCCESS:
-                running = self.running
-                if running is not child:
-                    # Another child than last tick's running one decides: interrupt that one.
-                    if running is not None and running.status == RUNNING:
-                        running.halt()
-                    if status == RUNNING:
-                        self.running = child
-                    elif running is not None:
-                        self.running = None
-                elif status != RUNNING:
-                    self.running = None
-                self.status = status
-                return status
-        self.running = None
-        self.status = SUCCESS
-        return SUCCESS
+    proceed = SUCCESS
 
 
-class MemorySequence(Composite):
-    """Sequence with memory (``memory: true``): resumes at the running child; finished ones stay done."""
+class _MemoryComposite(Composite):
+    """Sequence and selector with memory: resume at the running child, finished ones stay done."""
 
     __slots__ = ("index",)
-    kind = "sequence"
     memory = True
+    proceed: int
 
     def __init__(self, name: str | None, children: Iterable[Node], location: Location | None = None):
         super().__init__(name, children, location)
@@ -382,30 +396,39 @@ class MemorySequence(Composite):
     def tick(self, ctx: list) -> int:
         """Resume at the running child (the first on a fresh start)."""
         ticks = self.ticks
+        proceed = self.proceed
         if self.status == RUNNING:
             i = self.index
             status = ticks[i](ctx)
             if status == RUNNING:  # the usual tick: nothing else changes
                 return RUNNING
-            if status == FAILURE:
-                self.status = FAILURE
-                return FAILURE
+            if status != proceed:
+                self.status = status
+                return status
             i += 1
         else:
             i = 0
         n = len(ticks)
         while i < n:
             status = ticks[i](ctx)
-            if status != SUCCESS:
+            if status != proceed:
                 self.index = i
                 self.status = status
                 return status
             i += 1
-        self.status = SUCCESS
-        return SUCCESS
+        self.status = proceed
+        return proceed
 
 
-class Selector(Composite):
+class MemorySequence(_MemoryComposite):
+    """Sequence with memory (``memory: true``): resumes at the running child; finished ones stay done."""
+
+    __slots__ = ()
+    kind = "sequence"
+    proceed = SUCCESS
+
+
+class Selector(_ReactiveComposite):
     """Reactive selector, or fallback (``memory: false``): every tick from the first child.
 
     The first child that does not fail decides. When it is not the child that was running, that
@@ -414,65 +437,15 @@ class Selector(Composite):
 
     __slots__ = ()
     kind = "selector"
-
-    def tick(self, ctx: list) -> int:
-        """Tick children in order until one does not fail."""
-        for child, tick in self.pairs:
-            status = tick(ctx)
-            if status != FAILURE:
-                running = self.running
-                if running is not child:
-                    # Another child than last tick's running one decides: interrupt that one.
-                    if running is not None and running.status == RUNNING:
-                        running.halt()
-                    if status == RUNNING:
-                        self.running = child
-                    elif running is not None:
-                        self.running = None
-                elif status != RUNNING:
-                    self.running = None
-                self.status = status
-                return status
-        self.running = None
-        self.status = FAILURE
-        return FAILURE
+    proceed = FAILURE
 
 
-class MemorySelector(Composite):
+class MemorySelector(_MemoryComposite):
     """Selector with memory (``memory: true``): resumes at the running child, not re-checking earlier ones."""
 
-    __slots__ = ("index",)
+    __slots__ = ()
     kind = "selector"
-    memory = True
-
-    def __init__(self, name: str | None, children: Iterable[Node], location: Location | None = None):
-        super().__init__(name, children, location)
-        self.index = 0
-
-    def tick(self, ctx: list) -> int:
-        """Resume at the running child (the first on a fresh start)."""
-        ticks = self.ticks
-        if self.status == RUNNING:
-            i = self.index
-            status = ticks[i](ctx)
-            if status == RUNNING:  # the usual tick: nothing else changes
-                return RUNNING
-            if status == SUCCESS:
-                self.status = SUCCESS
-                return SUCCESS
-            i += 1
-        else:
-            i = 0
-        n = len(ticks)
-        while i < n:
-            status = ticks[i](ctx)
-            if status != FAILURE:
-                self.index = i
-                self.status = status
-                return status
-            i += 1
-        self.status = FAILURE
-        return FAILURE
+    proceed = FAILURE
 
 
 SUCCESS_ON_ALL, SUCCESS_ON_ONE = "success_on_all", "success_on_one"
