@@ -294,13 +294,21 @@ def compile_node(node: Node, scope: Scope) -> Getter:
     return lambda ctx: fn(left(ctx), right(ctx))
 
 
-def compile_expr(text: str | bool | float, scope: Scope, where: Location) -> Getter:
-    """Parse and compile one condition written at ``where`` (the first character of its text)."""
+def compile_expr(
+    text: str | bool | float,
+    scope: Scope,
+    where: Location,
+    compiler: Callable[[Node, Scope], Getter] = compile_node,
+) -> Getter:
+    """Parse and compile one condition written at ``where`` (the first character of its text).
+
+    ``compiler`` turns the AST into a closure (a scope with faster special cases passes its own).
+    """
     if isinstance(text, bool | int | float):
         value = text
         return lambda ctx: value
     try:
-        return compile_node(parse_expr(text), scope)
+        return compiler(parse_expr(text), scope)
     except ExprError as exc:
         raise OpforError(
             Diagnostic(where.shifted(exc.pos), f"in condition '{text}': {exc.message}")

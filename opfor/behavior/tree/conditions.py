@@ -21,16 +21,15 @@ from collections.abc import Callable, Iterable
 from opfor.behavior.expr import (
     Binary,
     Call,
-    ExprError,
     Getter,
     Name,
     Node,
     Num,
     Unary,
+    compile_expr,
     compile_node,
-    parse_expr,
 )
-from opfor.errors import Diagnostic, Location, OpforError
+from opfor.errors import Location
 
 
 class TreeScope:
@@ -125,12 +124,4 @@ def _truth(node: Node, scope: TreeScope) -> Getter:
 
 def compile_truth(text: str | bool | float, scope: TreeScope, where: Location) -> Getter:
     """Compile a condition written at ``where`` into a closure whose result is only tested for truth."""
-    if isinstance(text, bool | int | float):
-        value = text
-        return lambda ctx: value
-    try:
-        return _truth(parse_expr(text), scope)
-    except ExprError as exc:
-        raise OpforError(
-            Diagnostic(where.shifted(exc.pos), f"in condition '{text}': {exc.message}")
-        ) from None
+    return compile_expr(text, scope, where, compiler=_truth)

@@ -547,34 +547,35 @@ class Inverter(Decorator):
         return status
 
 
-class ForceSuccess(Decorator):
+class _Force(Decorator):
+    """Reports ``forced`` whenever the child finishes; RUNNING stays RUNNING."""
+
+    __slots__ = ()
+    forced: int
+
+    def tick(self, ctx: list) -> int:
+        """Tick the child; a finished child reports ``forced``."""
+        status = self.child_tick(ctx)
+        if status != RUNNING:
+            status = self.forced
+        self.status = status
+        return status
+
+
+class ForceSuccess(_Force):
     """SUCCESS whenever the child finishes; RUNNING stays RUNNING."""
 
     __slots__ = ()
     kind = "force_success"
-
-    def tick(self, ctx: list) -> int:
-        """Tick the child; a finished child is a success."""
-        status = self.child_tick(ctx)
-        if status == FAILURE:
-            status = SUCCESS
-        self.status = status
-        return status
+    forced = SUCCESS
 
 
-class ForceFailure(Decorator):
+class ForceFailure(_Force):
     """FAILURE whenever the child finishes; RUNNING stays RUNNING."""
 
     __slots__ = ()
     kind = "force_failure"
-
-    def tick(self, ctx: list) -> int:
-        """Tick the child; a finished child is a failure."""
-        status = self.child_tick(ctx)
-        if status == SUCCESS:
-            status = FAILURE
-        self.status = status
-        return status
+    forced = FAILURE
 
 
 class _Loop(Decorator):
