@@ -29,6 +29,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--select", "select"),
     ("--lr", "ppo.learning_rate"),
     ("--anneal-lr", "ppo.anneal_lr"),
+    ("--constant-lr", "ppo.anneal_lr"),
     ("--n-steps", "ppo.n_steps"),
     ("--batch-size", "ppo.batch_size"),
     ("--n-epochs", "ppo.n_epochs"),
@@ -60,7 +61,11 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--frames", "policy.frames"),
     ("--arena", "arena"),
 )
-NEGATIVE = {"--stochastic-eval"}  # boolean options that switch their setting off
+NEGATIVE = {"--stochastic-eval", "--constant-lr"}  # boolean options that switch their setting off
+NEGATIVE_HELP = {
+    "--stochastic-eval": "sample the evaluations' actions (seeded) instead of taking the most probable",
+    "--constant-lr": "keep the learning rate constant instead of decaying it to 0",
+}
 METAVARS = {
     "--select": "best|last",
     "--retain": "RULE>=X",
@@ -109,7 +114,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         doc = f.metadata.get("doc", "")
         if tp is bool:
             const = flag not in NEGATIVE
-            text = doc if const else "sample the evaluations' actions (seeded) instead of the most probable"
+            text = doc if const else NEGATIVE_HELP[flag]
             p.add_argument(flag, dest=key, action="store_const", const=const, default=None, help=text)
         elif typing.get_origin(tp) is list:
             p.add_argument(

@@ -388,7 +388,7 @@ class _Refinement:
         if model.bc is not None and self.cfg.retain.boost > 0:
             model.bc.boost = 0.0 if point.passed else self.cfg.retain.boost
         write_evaluations_csv(self.out / EVALUATIONS, self.points)
-        if model.get_env() is not None and hasattr(model, "_logger"):
+        if hasattr(model, "_logger"):  # SB3 makes its logger when learn() starts
             for key in ("mean", "median", "max", "std", "kills", "friendly_kills", "wall_hits"):
                 model.logger.record(f"eval/{key}", summary[key])
             for name, r in rules.items():

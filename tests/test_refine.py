@@ -281,7 +281,8 @@ def test_run_dir_outputs(tiny, tmp_path):
     info = json.loads((run.path / "run.json").read_text())
     assert info["made_by"] == "opfor refine" and info["dataset"]["sha256"] == tiny.dataset.sha256
     model = PPO.load(run.path / "policy.zip", device="cpu")
-    assert model.n_steps == 256 and model.learning_rate == pytest.approx(1e-4)
+    assert model.n_steps == 256 and model.n_epochs == 4
+    assert model.lr_schedule(1.0) == pytest.approx(1e-4) and model.lr_schedule(0.5) == pytest.approx(5e-5)
     # the refined run is itself a run: refine it again
     again = refine(run.path, tmp_path / "r2", quick(steps=1024), progress=False, lines=False)
     assert again.metrics["source_run"] == str(run.path)

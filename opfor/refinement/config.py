@@ -29,7 +29,7 @@ class PPOConfig:
     """stable-baselines3 PPO hyperparameters (names as in ``stable_baselines3.PPO``)."""
 
     learning_rate: float = field(1e-4, "Adam learning rate of the PPO updates", min=0.0)
-    anneal_lr: bool = field(False, "decay the learning rate linearly to 0 over the run's steps")
+    anneal_lr: bool = field(True, "decay the learning rate linearly to 0 over the run's steps")
     n_steps: int = field(256, "decisions per arena per rollout (a rollout is n_steps * envs)", min=2)
     batch_size: int = field(256, "minibatch size of the PPO updates", min=2)
     n_epochs: int = field(4, "passes over each rollout", min=1)
