@@ -5,9 +5,12 @@ draws row indices and gathers their windows (:func:`opfor.policies.gather_window
 padding rule the policy acts with), so the observations are never copied into memory whole.
 
 - **Labels.** The MLP kinds predict the action of a window's last step. GPT-2 is trained the way
-  sequence models are: each window predicts the action at *every* position (position t from
-  steps 0..t under causal attention), each step labelled once per epoch. Windows start on a
-  stride-``frames`` grid with a random phase per episode and epoch; padding slots carry no label.
+  sequence models are: one pass predicts the action at many positions of a window at once
+  (position t from steps 0..t under causal attention), each step labelled once per epoch. By
+  default the last half of each window's positions carry labels, so every label sees at least
+  half a window of history (``label_positions``; set it to ``frames`` to label every position).
+  Windows end on a stride-``label_positions`` grid with a random phase per episode and epoch;
+  padding slots carry no label.
 - **Value head.** Fitted by MSE to the discounted return-to-go of the recorded rewards
   (``gamma``), weighted by ``value_coef``, so PPO starts from a critic that knows the task. Its
   gradient stops at the shared base, which learns from the actions alone (the regression of
@@ -62,7 +65,9 @@ class CloneConfig:
     """Training settings of ``opfor clone`` (the policy's shape is a PolicyConfig)."""
 
     epochs: int = field(10, "passes over the train episodes", min=1)
-    batch_size: int = field(512, "labelled steps per batch (gpt2: batch_size // frames windows)", min=1)
+    batch_size: int = field(
+        512, "labelled steps per batch (gpt2: of batch_size // label_positions windows)", min=1
+    )
     lr: float = field(1e-3, "peak learning rate (Adam; linear warm-up, then cosine decay to 0)", min=0.0)
     warmup: float = field(
         0.02, "fraction of all batches spent warming the learning rate up", min=0.0, max=1.0
@@ -70,6 +75,11 @@ class CloneConfig:
     gamma: float = field(0.99, "discount of the returns the value head is fitted to", min=0.0, max=1.0)
     value_coef: float = field(0.5, "weight of the value loss beside the cross-entropy", min=0.0)
     seed: int = field(0, "seeds the initial weights and the order of the batches")
+    label_positions: int = field(
+        0,
+        "gpt2: labelled positions at the end of each window (0: half the window; frames: all of them)",
+        min=0,
+    )
     eval_batch_size: int = field(2048, "windows per forward pass when measuring accuracy", min=1)
     eval_steps: int = field(
         20_000,
@@ -138,6 +148,7 @@ class Batch:
     actions: torch.Tensor  # (B, T)
     returns: torch.Tensor  # (B, T)
     mask: torch.Tensor  # (B, T) bool
+    rows: np.ndarray | None = None  # (B, T) global dataset row of each position
 
     @property
     def samples(self) -> int:
@@ -145,10 +156,24 @@ class Batch:
         return int(self.mask.sum())
 
 
+def labelled_positions(frames: int, label_positions: int = 0) -> int:
+    """How many of a GPT-2 window's last positions carry labels (0: half the window, rounded up)."""
+    return min(frames, label_positions or (frames + 1) // 2)
+
+
 def epoch_batches(
-    source: WindowSource, train_rows: np.ndarray, sequence: bool, batch_size: int, rng: np.random.Generator
+    source: WindowSource,
+    train_rows: np.ndarray,
+    sequence: bool,
+    batch_size: int,
+    rng: np.random.Generator,
+    label_positions: int = 0,
 ) -> Iterator[Batch]:
-    """One epoch's batches over ``train_rows``, every step labelled once, in a seeded random order."""
+    """One epoch's batches over ``train_rows``, every step labelled once, in a seeded random order.
+
+    With ``sequence`` (gpt2) each window labels its last ``k = labelled_positions(frames,
+    label_positions)`` positions, so a label always sees at least ``frames - k + 1`` steps.
+    """
     n = source.frames
     if not sequence:
         order = rng.permutation(train_rows)
@@ -159,21 +184,23 @@ def epoch_batches(
                 torch.from_numpy(source.actions[rows][:, None]),
                 torch.from_numpy(source.returns[rows][:, None]),
                 torch.ones(len(rows), 1, dtype=torch.bool),
+                rows[:, None],
             )
         return
-    # Per episode a random phase p puts window ends at the steps s with (s + p) % n == n - 1, plus
+    # Per episode a random phase p puts window ends at the steps s with (s + p) % k == k - 1, plus
     # the episode's last step; the window ending at s labels the steps after the previous grid
-    # end, s - (s + p) % n - 1, so every step is labelled exactly once.
+    # end, s - (s + p) % k - 1 (at most k of them), so every step is labelled exactly once.
+    k = labelled_positions(n, label_positions)
     first = source.first[train_rows]
     starts = np.flatnonzero(np.r_[True, first[1:] != first[:-1]])
     lengths = np.diff(np.r_[starts, len(train_rows)])
-    phase = np.repeat(rng.integers(0, n, size=len(starts)), lengths)
-    offset = (train_rows - first + phase) % n
-    is_end = (offset == n - 1) | np.r_[first[1:] != first[:-1], True]
+    phase = np.repeat(rng.integers(0, k, size=len(starts)), lengths)
+    offset = (train_rows - first + phase) % k
+    is_end = (offset == k - 1) | np.r_[first[1:] != first[:-1], True]
     ends = train_rows[is_end]
     prev_end = np.maximum(ends - offset[is_end] - 1, first[is_end] - 1)
     order = rng.permutation(len(ends))
-    per_batch = max(1, batch_size // n)
+    per_batch = max(1, batch_size // k)
     for i in range(0, len(order), per_batch):
         sel = order[i : i + per_batch]
         rows, before = ends[sel], prev_end[sel]
@@ -184,6 +211,7 @@ def epoch_batches(
             torch.from_numpy(source.actions[idx]),
             torch.from_numpy(source.returns[idx]),
             torch.from_numpy(mask),
+            idx,
         )
 
 
@@ -256,7 +284,7 @@ def _lr_factor(step: int, total: int, warmup: int) -> float:
     return 0.5 * (1.0 + math.cos(math.pi * min(1.0, (step - warmup) / max(1, total - warmup))))
 
 
-def _identity(policy_cfg: PolicyConfig, cfg: CloneConfig, dataset) -> dict[str, Any]:
+def _identity(policy_cfg: PolicyConfig, cfg: CloneConfig, dataset: Dataset) -> dict[str, Any]:
     return {"policy": policy_cfg.to_dict(), "training": cfg.to_dict(), "dataset_sha256": dataset.sha256}
 
 
@@ -327,7 +355,7 @@ def clone(
                 net,
                 optimizer,
                 scheduler,
-                epoch_batches(source, train_rows, sequence, cfg.batch_size, rng),
+                epoch_batches(source, train_rows, sequence, cfg.batch_size, rng, cfg.label_positions),
                 cfg.value_coef,
                 on_batch=bar.batch_hook(f"epoch {epoch + 1}/{cfg.epochs}", per_epoch),
                 writer=writer,
@@ -413,9 +441,10 @@ def clone(
 def _batches_per_epoch(source: WindowSource, train_rows: np.ndarray, sequence: bool, cfg: CloneConfig) -> int:
     if not sequence:
         return math.ceil(len(train_rows) / cfg.batch_size)
-    # Grid windows per epoch: about steps / frames, plus one per episode for its tail.
+    # Grid windows per epoch: about steps / k, plus one per episode for its tail.
+    k = labelled_positions(source.frames, cfg.label_positions)
     episodes = int(np.sum(np.r_[True, source.first[train_rows][1:] != source.first[train_rows][:-1]]))
-    return math.ceil((len(train_rows) / source.frames + episodes) / max(1, cfg.batch_size // source.frames))
+    return math.ceil((len(train_rows) / k + episodes) / max(1, cfg.batch_size // k))
 
 
 def train_epoch(

@@ -14,7 +14,7 @@ from gymnasium import spaces
 
 from opfor.arena import ArenaConfig, KillBoxEnv, episode_seed
 from opfor.cli import main
-from opfor.clone import CloneConfig, WindowSource, check_dataset, clone
+from opfor.clone import CloneConfig, WindowSource, check_dataset, clone, epoch_batches
 from opfor.data import load_dataset, record_dataset
 from opfor.errors import OpforError
 from opfor.export import export_onnx, onnx_actions
@@ -100,6 +100,24 @@ def test_online_and_offline_windows_are_the_same():
     second = first.index(12)
     assert not offline[second, :-1].any() and offline[second, -1].any()
     assert env.observation_space.shape == (5, 57) and env.observation_space.contains(online[3])
+
+
+@pytest.mark.parametrize(("sequence", "label_positions"), [(False, 0), (True, 0), (True, 6), (True, 1)])
+def test_an_epoch_labels_every_train_step_once(dataset, sequence, label_positions):
+    """Batches label each train step exactly once, with its action, never a padding slot."""
+    source = WindowSource(dataset, 6, 0.99)
+    rows = source.rows(dataset.train_episodes)
+    batches = list(epoch_batches(source, rows, sequence, 64, np.random.default_rng(0), label_positions))
+    labelled = np.concatenate([b.rows[b.mask.numpy()] for b in batches])
+    np.testing.assert_array_equal(np.sort(labelled), rows)
+    for b in batches:
+        m = b.mask.numpy()
+        np.testing.assert_array_equal(b.actions.numpy()[m], source.actions[b.rows[m]])
+        # A labelled position holds its own step's observation (the window's slot for it).
+        slot = b.windows[:, -b.mask.shape[1] :].numpy()[m]
+        np.testing.assert_array_equal(slot, source.windows(b.rows[m])[:, -1])
+        if sequence:
+            assert not m[:, : 6 - (label_positions or 3)].any()
 
 
 @pytest.mark.parametrize("kind", KINDS)
