@@ -112,7 +112,7 @@ def _read_state(path: Path) -> dict[str, Any]:
 
 
 def _open_out(out: Path, resume: bool) -> dict[str, Any] | None:
-    """Check ``out`` may be written; the checkpoint state to resume from, if any."""
+    """Check ``out`` may be written (nothing is created yet); the checkpoint state to resume from, if any."""
     if (out / "run.json").exists():
         raise OpforError(f"{out}: already holds a finished run", hint="choose another --out, or delete it")
     state_path = out / CHECKPOINTS / STATE
@@ -126,7 +126,6 @@ def _open_out(out: Path, resume: bool) -> dict[str, Any] | None:
     ours = {"tb", CHECKPOINTS, EVALUATIONS}
     if out.exists() and any(p.name not in ours for p in out.iterdir()):
         raise OpforError(f"{out}: exists and is not a refinement's directory", hint="choose another --out")
-    out.mkdir(parents=True, exist_ok=True)
     return _read_state(state_path) if state_path.exists() else None
 
 
@@ -253,7 +252,7 @@ class _Refinement:
     ):
         self.plan, self.cfg, self.out = plan, plan.config, plan.out
         self.ckpt_dir = self.out / CHECKPOINTS
-        self.ckpt_dir.mkdir(exist_ok=True)
+        self.ckpt_dir.mkdir(parents=True, exist_ok=True)
         self.on_eval = on_eval
         cfg = self.cfg
         self.total = math.ceil(cfg.steps / cfg.rollout_size) * cfg.rollout_size

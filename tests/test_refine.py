@@ -127,6 +127,7 @@ def test_not_a_clone(tmp_path, capsys):
     (tmp_path / "plain").mkdir()
     with pytest.raises(OpforError, match="not a run directory"):
         refine(tmp_path / "plain", tmp_path / "out", quick())
+    assert not (tmp_path / "out").exists()
     assert main(["refine", str(tmp_path / "plain"), "--out", str(tmp_path / "out2")]) == 1
     assert "not a run directory (no run.json)" in capsys.readouterr().err
 
