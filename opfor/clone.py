@@ -568,13 +568,15 @@ class _Progress:
         return hook
 
     def epoch_done(self, row: dict[str, Any]) -> None:
-        """Print the epoch's line above the bar."""
+        """Close the epoch's bar (the batch count was estimated) and print its line above it."""
         if self.progress is None:
             return
+        if self.task is not None:
+            done = next(t.completed for t in self.progress.tasks if t.id == self.task)
+            self.progress.update(self.task, total=done)
         self.progress.console.print(
-            f"epoch {row['epoch']:>3}  loss {row['train_loss']:.4f}  value loss {row['value_loss']:.3f}  "
-            f"train acc {row['train_accuracy']:.2%}  test acc {row['test_accuracy']:.2%}  "
-            f"({row['seconds']:.1f} s)"
+            f"epoch {row['epoch']:>3}  loss {row['train_loss']:.4f}  value {row['value_loss']:.2f}  "
+            f"train {row['train_accuracy']:.2%}  test {row['test_accuracy']:.2%}  {row['seconds']:.0f} s"
         )
 
     def close(self) -> None:
