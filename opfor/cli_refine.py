@@ -212,7 +212,11 @@ def print_summary(m: dict[str, Any], path: str) -> None:
     console.print(table)
     for name, r in (m.get("test_retention") or {}).items():
         rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.1f}%"
-        console.print(f"retention {name}: {rate} (threshold {100 * r['threshold']:.1f}%)", highlight=False)
+        verdict = "meets" if r["passed"] else "FAILS"
+        console.print(
+            f"test retention {name}: {rate}, {verdict} the threshold {100 * r['threshold']:.1f}%",
+            highlight=False,
+        )
     console.print(f"chosen: {m['selection']['reason']}", highlight=False)
     console.print(
         f"{m['steps']:,} decisions in {m['seconds']:.0f} s ({m['steps_per_s']:.0f}/s)", highlight=False
