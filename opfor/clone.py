@@ -28,6 +28,7 @@ padding rule the policy acts with), so the observations are never copied into me
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import os
 import time
@@ -118,6 +119,8 @@ class WindowSource:
         for ref in dataset.episodes:
             lo = self.offsets[ref.shard]
             self.first[lo + ref.start : lo + ref.stop] = lo + ref.start
+        # Plain ndarray views of the memory maps: still on disk, without np.memmap's per-index cost.
+        self.obs = [np.asarray(shard.obs) for shard in dataset.shards]
         self.actions = dataset.column("actions").astype(np.int64)
         self.labels = dataset.column("label").astype(np.int64)
         self.returns = _returns_to_go(dataset.column("rewards").astype(np.float64), self.first, gamma)
@@ -127,17 +130,27 @@ class WindowSource:
         return self.dataset.episode_rows(episodes)
 
     def windows(self, rows: np.ndarray) -> np.ndarray:
-        """The windows ``(B, frames, D)`` ending at global ``rows``."""
+        """The windows ``(B, frames, D)`` ending at global ``rows`` (fastest when rows are sorted)."""
         rows = np.asarray(rows, np.int64)
-        out = np.empty((len(rows), self.frames, self.dataset.observation_space.shape[0]), np.float32)
         which = np.searchsorted(self.offsets, rows, side="right") - 1
-        for s in np.unique(which):
-            sel = which == s
-            lo = self.offsets[s]
-            out[sel] = gather_windows(
-                self.dataset.shards[s].obs, rows[sel] - lo, self.first[rows[sel]] - lo, self.frames
-            )
-        return out
+        order = None
+        if len(rows) > 1 and np.any(which[1:] < which[:-1]):
+            # Gather shard by shard, then restore the order with one integer scatter: boolean
+            # masks per shard cost more than the gathering itself.
+            order = np.argsort(which, kind="stable")
+            rows, which = rows[order], which[order]
+        bounds = np.flatnonzero(np.r_[True, which[1:] != which[:-1], True])
+        out = np.empty((len(rows), self.frames, self.dataset.observation_space.shape[0]), np.float32)
+        for lo, hi in itertools.pairwise(bounds):
+            shard = int(which[lo])
+            base = self.offsets[shard]
+            r = rows[lo:hi]
+            out[lo:hi] = gather_windows(self.obs[shard], r - base, self.first[r] - base, self.frames)
+        if order is None:
+            return out
+        restored = np.empty_like(out)
+        restored[order] = out
+        return restored
 
 
 @dataclass
@@ -178,7 +191,8 @@ def epoch_batches(
     if not sequence:
         order = rng.permutation(train_rows)
         for i in range(0, len(order), batch_size):
-            rows = order[i : i + batch_size]
+            # Sorted within the batch (the order inside a batch does not matter) for a fast gather.
+            rows = np.sort(order[i : i + batch_size])
             yield Batch(
                 torch.from_numpy(source.windows(rows)),
                 torch.from_numpy(source.actions[rows][:, None]),
@@ -202,7 +216,7 @@ def epoch_batches(
     order = rng.permutation(len(ends))
     per_batch = max(1, batch_size // k)
     for i in range(0, len(order), per_batch):
-        sel = order[i : i + per_batch]
+        sel = np.sort(order[i : i + per_batch])
         rows, before = ends[sel], prev_end[sel]
         idx, valid = window_rows(rows, source.first[rows], n)
         mask = valid & (idx > before[:, None])
