@@ -19,10 +19,11 @@ weapon:
   magazine: 10           # rounds
   range: 150.0           # m
 sensor:
-  rays: 11
+  rays: 41               # 3 degrees apart: no wider than a soldier seen at sensor range
   fov: 120.0             # degrees
   range: 30.0            # m
   block_distance: 3.0    # m
+  block_angle: 6.0       # degrees either side of the heading that blocked_ahead looks at
 rewards:                 # the paper's Table 1
   enemy_kill: 1.0
   friendly_kill: -4.0

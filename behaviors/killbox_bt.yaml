@@ -50,24 +50,23 @@ subtrees:
               - condition: blocked_ahead
               - action: backward
                 name: back_off
-                duration: 5
+                duration: 3
               - action: turn_right
                 name: turn_away
-                until: elapsed >= 12 and not blocked_ahead
-          # Between two rays an enemy is invisible for a few decisions, so a turn lasts at
-          # least 24 decisions of 3 degrees: more than the 60 degrees of half the view.
+                until: elapsed >= 2 and ahead_distance >= 10
+          # Turn towards an enemy while it is in sight (it stays in sight up to the line of fire).
           - sequence:
             memory: true
             children:
               - condition: enemy_left
               - action: turn_left
-                until: elapsed >= 24 and not enemy_left
+                until: not enemy_left
           - sequence:
             memory: true
             children:
               - condition: enemy_right
               - action: turn_right
-                until: elapsed >= 24 and not enemy_right
+                until: not enemy_right
 
 # The same behavior keeps the same rules as the state machine's (docs/retention.md), and the
 # tree's rollouts meet them exactly as the machine's do.

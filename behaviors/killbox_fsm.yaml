@@ -33,34 +33,36 @@ states:
         when: magazine_empty or not enemy_ahead
 
   turn_left:
-    # Between two rays an enemy is invisible for a few decisions, so the turn is timed: 24
-    # decisions of 3 degrees sweep more than the 60 degrees of half the field of view.
-    description: Turn towards an enemy seen on the left; give up once it has had time to come round.
+    # The rays are 3 degrees apart, no wider than a soldier at sensor range, so an enemy being
+    # turned towards stays in sight until it reaches the line of fire (engage takes over).
+    description: Turn towards an enemy seen on the left while it is in sight.
     action: turn_left
     transitions:
       - to: advance
-        when: time_in_state >= 24 and not enemy_left
+        when: not enemy_left
 
   turn_right:
-    description: Turn towards an enemy seen on the right; give up once it has had time to come round.
+    description: Turn towards an enemy seen on the right while it is in sight.
     action: turn_right
     transitions:
       - to: advance
-        when: time_in_state >= 24 and not enemy_right
+        when: not enemy_right
 
   back_off:
+    # Timed: three steps back look like the approach that came before them, so only an agent
+    # that remembers the obstacle knows it is backing off (the paper's example of history).
     description: Something is in the way; step back for a fixed time.
     action: backward
     transitions:
       - to: turn_away
-        when: time_in_state >= 5
+        when: time_in_state >= 3
 
   turn_away:
-    description: Turn away from the obstacle for a fixed time, then advance again.
+    description: Turn away from the obstacle until the line ahead is clear for 10 m, then advance again.
     action: turn_right
     transitions:
       - to: advance
-        when: time_in_state >= 12 and not blocked_ahead
+        when: time_in_state >= 2 and ahead_distance >= 10
 
 # What a cloned or refined policy must keep of this behavior: `opfor retention` checks these
 # (docs/retention.md). The machine's own rollouts meet every one of them at 100%.

@@ -42,7 +42,7 @@ def test_sb3_check_env_passes_without_warnings():
 def test_registered_id_makes_the_env():
     env = gym.make(ENV_ID, arena=str(ARENA_PATH))
     obs, _ = env.reset(seed=1)
-    assert obs.shape == (57,)
+    assert obs.shape == (5 * ArenaConfig().sensor.rays + 2,)
     assert env.action_space.n == len(ACTIONS) == 7
 
 
@@ -185,11 +185,12 @@ def test_turning_follows_turn_rate_and_process_interval():
 
 def test_observation_layout_matches_the_docstring():
     _, obs = scenario([(60, 50, "enemy"), (50, 60, "friendly")], heading=0.0)
-    centre = 5
+    rays = ArenaConfig().sensor.rays
+    centre = rays // 2
     assert obs[5 * centre] == pytest.approx((10 - 0.75) / 30)
     assert obs[5 * centre + 1 : 5 * centre + 5].tolist() == [0, 1, 0, 0]
-    assert obs[55] == 1.0 and obs[56] == 0.0
-    assert set(obs[:55].reshape(11, 5)[:, 1:].sum(axis=1).tolist()) == {1.0}  # one-hot per ray
+    assert obs[5 * rays] == 1.0 and obs[5 * rays + 1] == 0.0
+    assert set(obs[: 5 * rays].reshape(rays, 5)[:, 1:].sum(axis=1).tolist()) == {1.0}  # one-hot per ray
 
 
 def test_ray_kernel_agrees_with_pymunk_segment_queries():
@@ -234,6 +235,19 @@ def test_percepts_left_right_and_blocked():
     p = env.percepts(obs)
     assert p["blocked_ahead"] == 1.0 and p["friendly_ahead"] == 1.0
     assert p["ahead_distance"] == pytest.approx(1.75)
+
+
+def test_blocked_ahead_looks_only_within_block_angle():
+    """A soldier 2.8 m away, 25 degrees off the heading: inside a 12-degree cone, outside a 6-degree one."""
+    a = math.radians(25)
+    soldiers = [(50 + 2.8 * math.cos(a), 50 + 2.8 * math.sin(a), "friendly"), (10, 10, "enemy")]
+    narrow = replace(ArenaConfig().sensor, block_angle=6.0)
+    wide = replace(ArenaConfig().sensor, block_angle=12.0)
+    assert (narrow.block_rays, wide.block_rays) == (2, 4)  # rays 3 degrees apart
+    assert replace(wide, rays=11).block_rays == 1  # rays 12 degrees apart: the three central ones
+    for sensor, blocked in ((narrow, 0.0), (wide, 1.0)):
+        env, obs = scenario(soldiers, heading=0.0, sensor=sensor)
+        assert env.percepts(obs)["blocked_ahead"] == blocked
 
 
 def test_bad_reset_option_is_refused():

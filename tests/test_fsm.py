@@ -128,7 +128,8 @@ def test_reference_machine_reloads_whenever_it_enters_advance(fsm):
 
 def test_reference_machine_has_timed_states(fsm):
     timed = {s.name for s in fsm.states for t in s.transitions if "time_in_state" in t.when_text}
-    assert {"turn_left", "turn_right", "back_off", "turn_away"} <= timed
+    # Backing off and turning away are timed: what the machine does there depends on history.
+    assert {"back_off", "turn_away"} <= timed
 
 
 def test_unreachable_state_is_a_warning(tmp_path):

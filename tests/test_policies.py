@@ -32,6 +32,7 @@ from opfor.policies import (
 
 ROOT = Path(__file__).resolve().parents[1]
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
+OBS_DIM = 5 * ArenaConfig().sensor.rays + 2  # 5 values per ray, then ammo and shots fired
 TINY = {"hidden": 32, "head_hidden": 32, "embed": 32, "transformer_layers": 2, "heads": 2}
 """Network sizes small enough that a test clone takes a second."""
 
@@ -99,7 +100,7 @@ def test_online_and_offline_windows_are_the_same():
     # The first window of an episode is zeros but for its last slot: nothing of the episode before.
     second = first.index(12)
     assert not offline[second, :-1].any() and offline[second, -1].any()
-    assert env.observation_space.shape == (5, 57) and env.observation_space.contains(online[3])
+    assert env.observation_space.shape == (5, OBS_DIM) and env.observation_space.contains(online[3])
 
 
 @pytest.mark.parametrize(("sequence", "label_positions"), [(False, 0), (True, 0), (True, 6), (True, 1)])
@@ -127,7 +128,7 @@ def test_every_position_pass_matches_the_acting_pass(kind):
     policy = build_policy(
         PolicyConfig(kind=kind, **TINY), observation_space(ArenaConfig()), spaces.Discrete(7)
     )
-    windows = torch.rand(4, policy.policy_config.frames, 57)
+    windows = torch.rand(4, policy.policy_config.frames, OBS_DIM)
     seq_logits, seq_values = policy.sequence_outputs(windows)
     logits, values = policy.logits_and_values(windows)
     torch.testing.assert_close(seq_logits[:, -1], logits)
@@ -141,9 +142,9 @@ def test_gpt2_positions_see_only_the_past():
     policy = build_policy(
         PolicyConfig(kind="gpt2", frames=8, **TINY), observation_space(ArenaConfig()), spaces.Discrete(7)
     )
-    a = torch.rand(2, 8, 57)
+    a = torch.rand(2, 8, OBS_DIM)
     b = a.clone()
-    b[:, 5:] = torch.rand(2, 3, 57)
+    b[:, 5:] = torch.rand(2, 3, OBS_DIM)
     la, _ = policy.sequence_outputs(a)
     lb, _ = policy.sequence_outputs(b)
     torch.testing.assert_close(la[:, :5], lb[:, :5])
@@ -168,7 +169,7 @@ def test_saved_and_loaded_policies_act_identically(runs, kind):
 
     run = runs[kind]
     loaded = load_run(run.path)
-    windows = torch.rand(16, run.frames, 57)
+    windows = torch.rand(16, run.frames, OBS_DIM)
     ref = run.policy.logits_and_values(windows)[0]
     torch.testing.assert_close(loaded.policy.logits_and_values(windows)[0], ref)
     env = make_env(loaded, 2)
@@ -265,7 +266,7 @@ def test_eval_in_an_arena_with_other_spaces_is_refused(runs, tmp_path, capsys):
     arena.write_text("kind: arena\nsensor:\n  rays: 5\n")
     assert main(["eval", str(runs["mlp"].path), "--arena", str(arena), "--episodes", "1"]) == 1
     err = capsys.readouterr().err
-    assert "57 observation values" in err and "27 values (5 rays)" in err
+    assert f"{OBS_DIM} observation values" in err and "27 values (5 rays)" in err
 
 
 # -- ONNX --------------------------------------------------------------------------------------

@@ -234,7 +234,7 @@ def test_a_policy_run_dir_is_checked_in_its_own_arena(random_run, fsm_path, tmp_
     capsys.readouterr()
     args = ["retention", str(random_run), "--behavior", str(fsm_path), "--arena", str(arena)]
     assert main([*args, "--episodes", "1", "--out", str(tmp_path / "r2")]) == 1
-    assert "made for an arena with 11 rays" in capsys.readouterr().err
+    assert f"made for an arena with {ArenaConfig().sensor.rays} rays" in capsys.readouterr().err
 
 
 def test_the_tree_and_the_machine_are_the_same_behavior_to_retention(fsm_path, small_arena):

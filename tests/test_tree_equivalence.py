@@ -39,8 +39,9 @@ def trace(path, seed, episodes):
     return steps, results
 
 
-# Seed 0's episodes start both ways: with the reload, and with a turn at once (an enemy in view).
-@pytest.mark.parametrize(("seed", "episodes", "both_starts"), [(0, 6, True), (7, 4, False)])
+# Seed 7's episodes start both ways: with a turn at once (an enemy in view, as in most episodes)
+# and, in its sixth episode, with the reload.
+@pytest.mark.parametrize(("seed", "episodes", "both_starts"), [(7, 6, True), (0, 4, False)])
 def test_tree_and_state_machine_take_the_same_action_at_every_step(seed, episodes, both_starts):
     fsm_steps, fsm_results = trace(FSM, seed, episodes)
     bt_steps, bt_results = trace(BT, seed, episodes)

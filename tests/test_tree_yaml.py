@@ -280,7 +280,7 @@ def test_shipped_tree_validates_shows_and_runs(capsys):
     assert mermaid.startswith("flowchart TD") and "root/engage/fire" in mermaid and "n0 --> n1" in mermaid
     assert main(["show", BT, "--format", "dot"]) == 0
     dot = capsys.readouterr().out
-    assert dot.startswith('digraph "killbox"') and "#gt;" not in dot and "elapsed >= 24" in dot
+    assert dot.startswith('digraph "killbox"') and "#gt;" not in dot and "ahead_distance >= 10" in dot
     assert main(["run", BT, "--episodes", "1"]) == 0
     assert "return: mean" in capsys.readouterr().out
 

@@ -46,12 +46,24 @@ class WeaponConfig:
 class SensorConfig:
     """The ray-cast sensor that makes the observation."""
 
-    rays: int = field(11, "number of rays, odd so that one ray lies on the heading", min=1)
+    rays: int = field(41, "number of rays, odd so that one ray lies on the heading", min=1)
     fov: float = field(120.0, "field of view in degrees, spread evenly over the rays", min=0.0, max=360.0)
     range: float = field(30.0, "ray length in m; distances are divided by it", min=0.1)
     block_distance: float = field(
         3.0, "blocked_ahead: a central ray hits something closer than this, m", min=0.0
     )
+    block_angle: float = field(
+        6.0, "blocked_ahead looks at the rays within this many degrees of the heading", min=0.0
+    )
+
+    @property
+    def block_rays(self) -> int:
+        """How many rays on each side of the heading ray blocked_ahead looks at."""
+        if self.rays < 2:
+            return 0
+        spacing = self.fov / (self.rays - 1)
+        # The epsilon keeps a ray that lies exactly on block_angle inside the cone.
+        return min(int(self.block_angle / spacing + 1e-9), self.rays // 2) if spacing > 0 else self.rays // 2
 
 
 @dataclass(frozen=True)

@@ -86,7 +86,7 @@ class KillBoxEnv(gym.Env):
     | 6     | reload     | refill the magazine                                                  |
 
     ## Observation Space
-    ``Box(0, 1, (5 * rays + 2,), float32)``; with the default 11 rays, 57 values. Rays are spread
+    ``Box(0, 1, (5 * rays + 2,), float32)``; with the default 41 rays, 207 values. Rays are spread
     evenly over ``sensor.fov`` degrees, ray 0 leftmost (counter-clockwise of the heading), ray
     ``rays // 2`` on the heading (the line of fire), ray ``rays - 1`` rightmost. For ray ``i``:
 

@@ -28,7 +28,9 @@ PERCEPTS: tuple[Percept, ...] = (
     Percept("friendly_ahead", "bool", "the ray on the heading hits a friendly soldier first"),
     Percept("wall_ahead", "bool", "the ray on the heading hits a wall within sensor range"),
     Percept(
-        "blocked_ahead", "bool", "one of the three central rays hits anything closer than block_distance"
+        "blocked_ahead",
+        "bool",
+        "a ray within block_angle of the heading hits anything closer than block_distance",
     ),
     Percept("enemy_left", "bool", "a ray left of the heading sees an enemy"),
     Percept("enemy_right", "bool", "a ray right of the heading sees an enemy"),
@@ -49,14 +51,14 @@ PERCEPT_NAMES: tuple[str, ...] = tuple(p.name for p in PERCEPTS)
 
 
 @njit(cache=True)
-def _percepts(obs, rays, sensor_range, block_frac, magazine, out):  # pragma: no cover - compiled
+def _percepts(obs, rays, sensor_range, block_frac, block_rays, magazine, out):  # pragma: no cover - compiled
     centre = rays // 2
     c = 5 * centre
     out[0] = obs[c + 2]
     out[1] = obs[c + 3]
     out[2] = obs[c + 4]
     blocked = 0.0
-    for i in range(max(centre - 1, 0), min(centre + 2, rays)):
+    for i in range(centre - block_rays, centre + block_rays + 1):
         if obs[5 * i + 1] == 0.0 and obs[5 * i] < block_frac:
             blocked = 1.0
     out[3] = blocked
@@ -98,7 +100,7 @@ class PerceptReader:
 
     def __init__(self, config: ArenaConfig):
         s = config.sensor
-        self._args = (s.rays, s.range, s.block_distance / s.range, config.weapon.magazine)
+        self._args = (s.rays, s.range, s.block_distance / s.range, s.block_rays, config.weapon.magazine)
         self._out = np.zeros(len(PERCEPTS))
 
     def read(self, obs: np.ndarray) -> list[float]:
