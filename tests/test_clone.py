@@ -65,10 +65,12 @@ def metronome(tmp_path_factory):
     """The metronome recorded for 4000 steps."""
     root = tmp_path_factory.mktemp("metronome")
     (root / "metronome.yaml").write_text(METRONOME)
+    arena = small_arena()
     record_dataset(
         root / "metronome.yaml",
         root / "data",
-        arena=small_arena(),
+        # The metronome never looks: 11 rays instead of 41 keep its small networks small.
+        arena=replace(arena, sensor=replace(arena.sensor, rays=11)),
         steps=4000,
         progress=False,
         test_fraction=0.2,

@@ -172,7 +172,7 @@ def test_refusals(reference, tmp_path):
     with pytest.raises(OpforError, match=r"arena: .*differs in: episode_steps"):
         record(reference, episode_steps=100, resume=True)
     other = tmp_path / "other.yaml"
-    other.write_text(FSM.read_text().replace("time_in_state >= 5", "time_in_state >= 6"))
+    other.write_text(FSM.read_text().replace("time_in_state >= 3", "time_in_state >= 4"))
     with pytest.raises(OpforError, match="behavior: the dataset was recorded from"):
         record_dataset(other, reference, arena=tiny_arena(), steps=STEPS, seed=3, resume=True, progress=False)
     with pytest.raises(OpforError, match="not an opfor dataset"):
