@@ -32,10 +32,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from opfor.arena import VOCABULARY, ArenaConfig, load_arena
+from opfor.arena import ACTIONS, VOCABULARY, ArenaConfig, load_arena
 from opfor.behavior import Behavior, load_behavior
 from opfor.errors import OpforError
 from opfor.evaluate import BehaviorAgent, rollout, summarize
@@ -323,10 +324,20 @@ class _Refinement:
         cfg, ds = self.cfg, self.plan.dataset
         source = WindowSource(ds, self.plan.policy_config.frames, cfg.ppo.gamma)
         per_update = cfg.bc.batches or max(1, cfg.rollout_size // cfg.ppo.batch_size)
+        rows = source.rows(ds.train_episodes)
+        if cfg.bc.actions:
+            wanted = [ACTIONS.index(name) for name in cfg.bc.actions]
+            rows = rows[np.isin(source.actions[rows], wanted)]
+            if len(rows) == 0:
+                raise OpforError(
+                    f"{ds.path}: no training step of the dataset has the action(s) "
+                    f"{', '.join(cfg.bc.actions)} that 'bc.actions' restricts BC to",
+                    hint="name actions the recorded behavior takes, or leave bc.actions empty",
+                )
         return BCRegulariser(
             policy,
             source,
-            source.rows(ds.train_episodes),
+            rows,
             cfg.bc,
             cfg.ppo.learning_rate,
             per_update,

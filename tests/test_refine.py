@@ -325,6 +325,33 @@ def test_bc_dataset_must_be_the_clones(tiny, tmp_path):
     assert run.metrics["steps"] == 1024
 
 
+def test_bc_restricted_to_actions_teaches_only_those(tiny, tmp_path):
+    """BC on the reload steps alone makes a near-uniform policy reload where the machine reloads."""
+    from opfor.clone import WindowSource, predict_actions
+
+    ds = tiny.dataset
+    source = WindowSource(ds, 1, 0.99)
+    rows = source.rows(ds.test_episodes)
+    reload_rows = rows[source.actions[rows] == 6]
+    cfg = quick(
+        steps=1024,
+        select="last",
+        critic_warmup__steps=0,
+        bc__strength=20.0,
+        bc__batches=40,
+        bc__actions=["reload"],
+        ppo__learning_rate=1e-5,
+    )
+    run = refine(tiny.weak, tmp_path / "o", cfg, progress=False, lines=False)
+    before = predict_actions(load_run(tiny.weak).policy, source, reload_rows, 4096)
+    after = predict_actions(load_run(run.path).policy, source, reload_rows, 4096)
+    assert (before == 6).mean() < 0.5 < (after == 6).mean()
+    with pytest.raises(OpforError, match=r"unknown action 'relaod' \(did you mean 'reload'\?\)"):
+        refine(tiny.weak, tmp_path / "o2", quick(steps=1024, bc__strength=1.0, bc__actions=["relaod"]))
+    with pytest.raises(OpforError, match="no training step of the dataset has the action"):
+        refine(tiny.weak, tmp_path / "o3", quick(steps=1024, bc__strength=1.0, bc__actions=["noop"]))
+
+
 # -- resume after a kill -------------------------------------------------------------------------
 
 

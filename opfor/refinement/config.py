@@ -16,7 +16,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from opfor.errors import Diagnostics, Location, OpforError
+from opfor.arena import ACTIONS
+from opfor.errors import Diagnostics, Location, OpforError, did_you_mean
 from opfor.policies import PolicyConfig
 from opfor.typedconfig import field, parse_dataclass, to_plain
 from opfor.yamlio import load_yaml_file, load_yaml_text
@@ -68,6 +69,9 @@ class BCConfig:
     )
     batches: int = field(0, "BC minibatches after each PPO update; 0: as many as PPO takes per epoch", min=0)
     dataset: str = field("", "dataset dir for the BC loss; empty: the clone's own (its run.json)")
+    actions: list[str] = field(
+        [], "BC only on the dataset's steps where the behavior took these actions; empty: every step"
+    )
 
 
 @dataclass(frozen=True)
@@ -147,6 +151,17 @@ def check_config(cfg: RefineConfig, where: Location | None = None) -> RefineConf
     if cfg.retain.boost > 0 and not cfg.retain.rules:
         diags.error(
             where, "'retain.boost' raises BC strength when a --retain rule fails, but no rule is given"
+        )
+    for name in cfg.bc.actions:
+        if name not in ACTIONS:
+            diags.error(
+                where,
+                f"'bc.actions': unknown action '{name}'{did_you_mean(name, ACTIONS)}; "
+                f"the kill-box's actions are {', '.join(ACTIONS)}",
+            )
+    if cfg.bc.actions and cfg.bc.strength <= 0 and cfg.retain.boost <= 0:
+        diags.error(
+            where, "'bc.actions' restricts the BC loss, but BC is off (bc.strength and retain.boost are 0)"
         )
     if cfg.from_scratch and cfg.bc.strength > 0 and not cfg.bc.dataset:
         diags.error(where, "BC from scratch needs a dataset ('bc.dataset' / --dataset): there is no clone's")
