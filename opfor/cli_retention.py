@@ -55,6 +55,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         metavar="PATH",
         help="arena YAML (default: the arena the policy run was made for, else the built-in kill-box)",
     )
+    p.add_argument(
+        "--stochastic",
+        action="store_true",
+        help="policies sample their actions (seeded by --seed) instead of taking the most probable",
+    )
     p.set_defaults(func=cmd_retention)
 
 
@@ -67,10 +72,15 @@ def cmd_retention(args: argparse.Namespace) -> int:
     behavior = load_checked_behavior(args.behavior)
     if any(path and Path(path).is_dir() for path in (args.policy, args.against)):
         _one_inference_thread()
+    from opfor.retention.check import load_source
+
+    def source(spec: str | None):
+        return None if spec is None else load_source(spec, stochastic=args.stochastic, seed=args.seed)
+
     report = build_report(
-        args.policy,
+        source(args.policy),
         behavior,
-        against=args.against,
+        against=source(args.against),
         arena=args.arena,
         episodes=args.episodes,
         seed=args.seed,

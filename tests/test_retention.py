@@ -237,6 +237,22 @@ def test_a_policy_run_dir_is_checked_in_its_own_arena(random_run, fsm_path, tmp_
     assert f"made for an arena with {ArenaConfig().sensor.rays} rays" in capsys.readouterr().err
 
 
+def test_stochastic_retention_samples_seeded_actions(random_run, fsm_path, tmp_path, capsys):
+    """--stochastic samples the policy's actions: seeded, so the same seed gives the same report."""
+    from opfor.retention.check import load_source
+
+    def actions(stochastic: bool, seed: int):
+        src = load_source(random_run, stochastic=stochastic, seed=seed)
+        return evaluate_retention(src, fsm_path, episodes=2, seed=seed).trace.actions
+
+    sampled = actions(True, 4)
+    assert (sampled == actions(True, 4)).all() and not (sampled == actions(False, 4)).all()
+    args = ["retention", str(random_run), "--behavior", str(fsm_path), "--episodes", "2", "--stochastic"]
+    assert main([*args, "--out", str(tmp_path / "r")]) in (0, 3)
+    data = json.loads((tmp_path / "r" / "retention.json").read_text())
+    assert data["sources"][1]["name"] == "random-mlp (sampled)"
+
+
 def test_the_tree_and_the_machine_are_the_same_behavior_to_retention(fsm_path, small_arena):
     tree_path = fsm_path.with_name("killbox_bt.yaml")
     # The machine checked against the tree: the tree's rules, the tree as shadow, tree-path states.

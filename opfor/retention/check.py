@@ -37,8 +37,18 @@ class Source:
     arena: ArenaConfig | None = None  # the arena it was made for, when it knows (policy runs)
 
 
-def load_source(spec: Source | Behavior | Agent | str | Path, name: str | None = None) -> Source:
-    """A source from a run directory, a behavior file, a Behavior or an Agent."""
+def load_source(
+    spec: Source | Behavior | Agent | str | Path,
+    name: str | None = None,
+    stochastic: bool = False,
+    seed: int = 0,
+) -> Source:
+    """A source from a run directory, a behavior file, a Behavior or an Agent.
+
+    A run's policy takes its most probable action, or with ``stochastic`` samples its actions
+    from a generator seeded by ``seed`` (as ``opfor eval --stochastic`` and refinement's sampled
+    evaluation points do).
+    """
     if isinstance(spec, Source):
         return spec
     if isinstance(spec, Behavior):
@@ -48,7 +58,7 @@ def load_source(spec: Source | Behavior | Agent | str | Path, name: str | None =
         if not path.exists():
             raise OpforError(Diagnostic(Location(str(path)), "no such run directory or behavior file"))
         if path.is_dir():
-            return _load_run(path, name)
+            return _load_run(path, name, stochastic, seed)
         behavior = load_behavior(path, VOCABULARY)
         return Source(name or behavior.name, "behavior", str(path), BehaviorAgent(behavior), behavior)
     if callable(getattr(spec, "act", None)) and callable(getattr(spec, "reset", None)):
@@ -56,13 +66,13 @@ def load_source(spec: Source | Behavior | Agent | str | Path, name: str | None =
     raise TypeError(f"cannot check {spec!r}: give a run dir, a behavior file, a Behavior or an Agent")
 
 
-def _load_run(path: Path, name: str | None) -> Source:
+def _load_run(path: Path, name: str | None, stochastic: bool, seed: int) -> Source:
     from opfor.policies import PolicyAgent, load_run  # torch: only when a policy is checked
 
     run = load_run(path)
-    return Source(
-        name or path.name, "policy", str(path), PolicyAgent(run, deterministic=True), None, run.arena
-    )
+    agent = PolicyAgent(run, deterministic=not stochastic, seed=seed)
+    label = name or (f"{path.name} (sampled)" if stochastic else path.name)
+    return Source(label, "policy", str(path), agent, None, run.arena)
 
 
 def load_reference(spec: Behavior | str | Path) -> Behavior:
