@@ -48,6 +48,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--bc-batches", "bc.batches"),
     ("--dataset", "bc.dataset"),
     ("--bc-action", "bc.actions"),
+    ("--bc-context", "bc.context"),
     ("--eval-every", "eval.every"),
     ("--eval-episodes", "eval.episodes"),
     ("--eval-seed", "eval.seed"),

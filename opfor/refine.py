@@ -32,11 +32,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from stable_baselines3.common.callbacks import BaseCallback
 
-from opfor.arena import ACTIONS, VOCABULARY, ArenaConfig, load_arena
+from opfor.arena import VOCABULARY, ArenaConfig, load_arena
 from opfor.behavior import Behavior, load_behavior
 from opfor.errors import OpforError
 from opfor.evaluate import BehaviorAgent, rollout, summarize
@@ -44,7 +43,7 @@ from opfor.policies import OpforPolicy, PolicyConfig, Run, load_run, make_env, s
 from opfor.policies.run import write_json_atomic
 from opfor.refinement.config import RefineConfig, check_config, config_from_dict, differences
 from opfor.refinement.evaluation import EvalPoint, Evaluator, choose, write_evaluations_csv
-from opfor.refinement.ppo import BCRegulariser, RefinePPO
+from opfor.refinement.ppo import BCRegulariser, RefinePPO, bc_rows
 from opfor.refinement.progress import RefineProgress
 
 CHECKPOINTS = "checkpoints"
@@ -326,8 +325,7 @@ class _Refinement:
         per_update = cfg.bc.batches or max(1, cfg.rollout_size // cfg.ppo.batch_size)
         rows = source.rows(ds.train_episodes)
         if cfg.bc.actions:
-            wanted = [ACTIONS.index(name) for name in cfg.bc.actions]
-            rows = rows[np.isin(source.actions[rows], wanted)]
+            rows = bc_rows(source, rows, cfg.bc.actions, cfg.bc.context)
             if len(rows) == 0:
                 raise OpforError(
                     f"{ds.path}: no training step of the dataset has the action(s) "

@@ -325,6 +325,25 @@ def test_bc_dataset_must_be_the_clones(tiny, tmp_path):
     assert run.metrics["steps"] == 1024
 
 
+def test_bc_rows_are_the_actions_and_their_neighbours_in_the_same_episode(tiny):
+    from opfor.clone import WindowSource
+    from opfor.refinement.ppo import bc_rows
+
+    source = WindowSource(tiny.dataset, 1, 0.99)
+    rows = source.rows(tiny.dataset.train_episodes)
+    reloads = bc_rows(source, rows, ["reload"])
+    assert len(reloads) and (source.actions[reloads] == 6).all()
+    assert len(reloads) == (source.actions[rows] == 6).sum()
+    near = bc_rows(source, rows, ["reload"], context=2)
+    assert set(reloads) <= set(near) and np.isin(near, rows).all()
+    for r in near:
+        # every chosen row is within 2 steps of a reload of its own episode
+        lo, hi = max(r - 2, source.first[r]), r + 3
+        window = np.arange(lo, hi)
+        window = window[(window < len(source.first)) & (source.first[window] == source.first[r])]
+        assert (source.actions[window] == 6).any()
+
+
 def test_bc_restricted_to_actions_teaches_only_those(tiny, tmp_path):
     """BC on the reload steps alone makes a near-uniform policy reload where the machine reloads."""
     from opfor.clone import WindowSource, predict_actions

@@ -72,6 +72,9 @@ class BCConfig:
     actions: list[str] = field(
         [], "BC only on the dataset's steps where the behavior took these actions; empty: every step"
     )
+    context: int = field(
+        0, "with bc.actions, also the steps up to this many decisions either side (same episode)", min=0
+    )
 
 
 @dataclass(frozen=True)
@@ -159,6 +162,8 @@ def check_config(cfg: RefineConfig, where: Location | None = None) -> RefineConf
                 f"'bc.actions': unknown action '{name}'{did_you_mean(name, ACTIONS)}; "
                 f"the kill-box's actions are {', '.join(ACTIONS)}",
             )
+    if cfg.bc.context and not cfg.bc.actions:
+        diags.error(where, "'bc.context' widens the steps 'bc.actions' selects, but no action is given")
     if cfg.bc.actions and cfg.bc.strength <= 0 and cfg.retain.boost <= 0:
         diags.error(
             where, "'bc.actions' restricts the BC loss, but BC is off (bc.strength and retain.boost are 0)"

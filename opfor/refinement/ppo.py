@@ -26,9 +26,27 @@ from stable_baselines3 import PPO
 from stable_baselines3.common.utils import explained_variance
 from torch.nn import functional as F
 
+from opfor.arena import ACTIONS
 from opfor.clone import Batch, WindowSource, batch_loss, epoch_batches
 from opfor.policies import OpforPolicy
 from opfor.refinement.config import BCConfig
+
+
+def bc_rows(source: WindowSource, rows: np.ndarray, actions: list[str], context: int = 0) -> np.ndarray:
+    """The ``rows`` whose behavior action is one of ``actions``, and those ``context`` steps either side.
+
+    The neighbours teach what the behavior did around the habit (the turn before a reload, the
+    step forward after it), so that BC on a few actions does not make them the answer everywhere.
+    """
+    picked = rows[np.isin(source.actions[rows], [ACTIONS.index(name) for name in actions])]
+    if context == 0 or len(picked) == 0:
+        return picked
+    near = (picked[:, None] + np.arange(-context, context + 1)[None, :]).ravel()
+    owner = np.repeat(picked, 2 * context + 1)
+    inside = (near >= 0) & (near < len(source.first))
+    near, owner = near[inside], owner[inside]
+    near = near[source.first[near] == source.first[owner]]  # the same episode only
+    return np.intersect1d(near, rows)
 
 
 class BCRegulariser:
