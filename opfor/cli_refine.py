@@ -58,6 +58,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--retain", "retain.rules"),
     ("--behavior", "retain.behavior"),
     ("--retain-boost", "retain.boost"),
+    ("--retain-penalty", "retain.penalty"),
     ("--from-scratch", "from_scratch"),
     ("--policy", "policy.kind"),
     ("--frames", "policy.frames"),

@@ -284,7 +284,14 @@ class _Refinement:
             torch.set_num_threads(cfg.threads)
         # A resumed run reseeds from the step count so its new episodes differ from the first start's.
         seed = cfg.seed + start
-        env = make_env(plan.policy_config, cfg.envs, arena=plan.arena, seed=seed, subprocess=cfg.subprocess)
+        env = make_env(
+            plan.policy_config,
+            cfg.envs,
+            arena=plan.arena,
+            seed=seed,
+            subprocess=cfg.subprocess,
+            wrapper=self._penalty_wrapper(),
+        )
         p = cfg.ppo
         model = RefinePPO(
             OpforPolicy,
@@ -316,6 +323,21 @@ class _Refinement:
         if plan.dataset is not None:
             model.bc = self._regulariser(model.policy)
         return model
+
+    def _penalty_wrapper(self) -> Callable | None:
+        cfg, plan = self.cfg, self.plan
+        if cfg.retain.penalty <= 0:
+            return None
+        from opfor.refinement.penalty import RetentionPenalty, penalised_rules
+
+        rules = penalised_rules(plan.rules)
+        if not rules:
+            raise OpforError(
+                "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
+                hint="name a per-decision rule (one with when/expect) in --retain",
+            )
+        behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
+        return lambda env: RetentionPenalty(env, rules, behavior, penalty, arena)
 
     def _regulariser(self, policy: OpforPolicy) -> BCRegulariser:
         from opfor.clone import WindowSource

@@ -371,6 +371,59 @@ def test_bc_restricted_to_actions_teaches_only_those(tiny, tmp_path):
         refine(tiny.weak, tmp_path / "o3", quick(steps=1024, bc__strength=1.0, bc__actions=["noop"]))
 
 
+def _rules(text: str):
+    from opfor.arena import VOCABULARY
+    from opfor.behavior import load_behavior
+    from opfor.retention import load_rules
+
+    return load_behavior(text, VOCABULARY), load_rules(load_behavior(text, VOCABULARY))
+
+
+def test_retention_penalty_charges_exactly_the_violating_decisions(tmp_path):
+    """Starting forward without a reload costs the penalty; with one it costs nothing."""
+    from opfor.arena import ACTIONS, KillBoxEnv
+    from opfor.policies.history import HistoryWrapper
+    from opfor.refinement.penalty import RetentionPenalty, penalised_rules
+
+    behavior, rules = _rules(FSM)
+    kept = penalised_rules([r for r in rules if r.name == "reload-on-forward"])
+    plain = HistoryWrapper(KillBoxEnv(config=ARENA), 4)
+    charged = RetentionPenalty(HistoryWrapper(KillBoxEnv(config=ARENA), 4), kept, behavior, 5.0, ARENA)
+    script = ["turn_left", "forward", "reload", "forward", "turn_left", "forward", "forward"]
+    plain.reset(seed=3)
+    charged.reset(seed=3)
+    costs = []
+    for name in script:
+        a = ACTIONS.index(name)
+        _, r_plain, *_ = plain.step(a)
+        _, r_charged, _, _, info = charged.step(a)
+        assert r_plain - r_charged == info["retention_penalty"]
+        costs.append(info["retention_penalty"])
+    assert costs == [0.0, 5.0, 0.0, 0.0, 0.0, 5.0, 0.0]
+
+
+def test_retention_penalty_refuses_rules_it_cannot_check_as_they_happen(tmp_path):
+    from opfor.refinement.penalty import penalised_rules
+
+    text = FSM.read_text() + (
+        "\n  reload-when-empty:\n    when: magazine_empty\n    expect: within(3, action == reload)\n"
+        "    threshold: 0.9\n"
+        "\n  late-fire:\n    when: step > 10 and action == fire\n    expect: enemy_ahead\n"
+        "    threshold: 0.9\n"
+    )
+    path = tmp_path / "more_rules.yaml"
+    path.write_text(text)
+    _, rules = _rules(path)
+    by_name = {r.name: r for r in rules}
+    assert [r.name for r in penalised_rules(rules[:3])] == ["reload-on-forward", "fire-only-at-enemies"]
+    with pytest.raises(OpforError, match="rule 'reload-when-empty' looks ahead"):
+        penalised_rules([by_name["reload-when-empty"]])
+    with pytest.raises(OpforError, match="rule 'late-fire' reads step"):
+        penalised_rules([by_name["late-fire"]])
+    with pytest.raises(OpforError, match=r"'retain\.penalty' charges for breaking --retain rules"):
+        refine(None, tmp_path / "o", quick(from_scratch=True, retain__penalty=1.0))
+
+
 # -- resume after a kill -------------------------------------------------------------------------
 
 

@@ -17,10 +17,12 @@ import json
 import os
 import platform
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
@@ -139,13 +141,15 @@ def make_env(
     seed: int | None = None,
     subprocess: bool = False,
     monitor: bool = True,
+    wrapper: Callable[[gym.Env], gym.Env] | None = None,
 ):
     """A stable-baselines3 VecEnv of ``n_envs`` kill-boxes whose observation is the policy's window.
 
     ``source`` is a run (or its path), whose arena is used unless ``arena`` is given, or a
     PolicyConfig (then ``arena`` defaults to the built-in kill-box). Each env is a
     :class:`~opfor.policies.history.HistoryWrapper` (inside a ``Monitor`` when ``monitor``, so
-    SB3 logs episode returns); ``seed`` seeds env i with ``seed + i``.
+    SB3 logs episode returns), wrapped last by ``wrapper`` when one is given (what it does to
+    rewards is then not in the Monitor's returns); ``seed`` seeds env i with ``seed + i``.
     """
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv, SubprocVecEnv
@@ -161,7 +165,8 @@ def make_env(
 
     def make_one():
         env = HistoryWrapper(KillBoxEnv(config=arena), frames)
-        return Monitor(env) if monitor else env
+        env = Monitor(env) if monitor else env
+        return wrapper(env) if wrapper is not None else env
 
     vec = (SubprocVecEnv if subprocess else DummyVecEnv)([make_one] * n_envs)
     if seed is not None:

@@ -98,6 +98,11 @@ class RetainConfig:
     boost: float = field(
         0.0, "BC strength used while the last evaluation failed a requirement; 0: no boost", min=0.0
     )
+    penalty: float = field(
+        0.0,
+        "training reward taken off each decision that breaks a per-decision requirement; 0: none",
+        min=0.0,
+    )
 
 
 @dataclass(frozen=True)
@@ -151,6 +156,8 @@ def check_config(cfg: RefineConfig, where: Location | None = None) -> RefineConf
             f"'ppo.batch_size' ({cfg.ppo.batch_size}) is larger than a rollout "
             f"(ppo.n_steps {cfg.ppo.n_steps} x envs {cfg.envs} = {cfg.rollout_size})",
         )
+    if cfg.retain.penalty > 0 and not cfg.retain.rules:
+        diags.error(where, "'retain.penalty' charges for breaking --retain rules, but no rule is given")
     if cfg.retain.boost > 0 and not cfg.retain.rules:
         diags.error(
             where, "'retain.boost' raises BC strength when a --retain rule fails, but no rule is given"

@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from opfor.behavior import Behavior
-from opfor.behavior.expr import Binary, ExprError, parse_expr
+from opfor.behavior.expr import Binary, Call, ExprError, Node, Num, Unary, parse_expr
 from opfor.errors import Diagnostic, Diagnostics, Location, OpforError, did_you_mean
 from opfor.retention.lang import Compiler, EpisodeScope, StepScope, Value, compile_rule_expr
 from opfor.retention.measures import wilson_interval
@@ -73,17 +73,27 @@ class Rule:
         """The same rule with another threshold (``--retain RULE>=X``)."""
         return replace(self, threshold=threshold)
 
+    def triggers_and_violations(self, trace: Trace) -> tuple[np.ndarray, np.ndarray]:
+        """Per decision of a step rule: where it is checked, and where the check fails."""
+        assert self._test is not None and self.kind == "step"
+        n = len(trace)
+        trig = np.broadcast_to(self._when.fn(trace), (n,)) if self._when else np.ones(n, dtype=bool)
+        ok = np.broadcast_to(self._test.fn(trace), (n,))
+        return trig, trig & ~ok
+
+    def horizon(self) -> tuple[int, int]:
+        """How many decisions before and after a step rule's check it reads (``prev(x, 2)``: 2 before)."""
+        spans = [_span(parse_expr(text)) for text in (self.when, self.expect)]
+        return max(p for p, _ in spans), max(f for _, f in spans)
+
     def evaluate(self, trace: Trace) -> RuleResult:
         """Check the rule over a trace."""
         assert self._test is not None
         if self.kind == "episode":
             return self._evaluate_episodes(trace)
-        n = len(trace)
-        trig = np.broadcast_to(self._when.fn(trace), (n,)) if self._when else np.ones(n, dtype=bool)
-        ok = np.broadcast_to(self._test.fn(trace), (n,))
+        trig, bad = self.triggers_and_violations(trace)
         at = trace.starts[:-1]
         per_trig = np.add.reduceat(trig.astype(np.int64), at)
-        bad = trig & ~ok
         per_bad = np.add.reduceat(bad.astype(np.int64), at)
         triggers, violations = int(per_trig.sum()), int(per_bad.sum())
         examples = [_step_example(trace, int(i)) for i in _spread(np.flatnonzero(bad), trace)]
@@ -137,6 +147,32 @@ class Rule:
             per_episode=per_episode,
             violations=examples,
         )
+
+
+def _span(node: Node) -> tuple[int, int]:
+    """Decisions before and after the current one that an expression reads."""
+    if isinstance(node, Unary):
+        return _span(node.operand)
+    if isinstance(node, Binary):
+        (p1, f1), (p2, f2) = _span(node.left), _span(node.right)
+        return max(p1, p2), max(f1, f2)
+    if not isinstance(node, Call):
+        return 0, 0
+    inner = [_span(arg) for arg in node.args]
+    past, future = max((p for p, _ in inner), default=0), max((f for _, f in inner), default=0)
+    k = node.args[0].value if node.args and isinstance(node.args[0], Num) else 0
+    shift = node.args[1].value if len(node.args) == 2 and isinstance(node.args[1], Num) else 1
+    if node.name == "prev":
+        return past + int(shift), future
+    if node.name == "next":
+        return past, future + int(shift)
+    if node.name in ("becomes", "changed"):
+        return past + 1, future
+    if node.name == "recently":
+        return past + int(k), future
+    if node.name in ("within", "throughout"):
+        return past, future + int(k)
+    return past, future
 
 
 def format_rate(rate: float | None, threshold: float) -> str:
