@@ -183,6 +183,22 @@ def _state(path: Path) -> dict[str, torch.Tensor]:
     return load_file(str(path / "policy.safetensors"))
 
 
+def test_a_requirement_never_triggered_is_not_met(tiny, tmp_path):
+    """A policy cannot pass the gate by never entering the situation a rule is about."""
+    from opfor.refinement.evaluation import Evaluator
+
+    path = tmp_path / "idle_rule.yaml"
+    path.write_text(
+        FSM.read_text()
+        + "\n  idle-reloads:\n    when: action == noop\n    expect: prev(action) == reload\n"
+        + "    threshold: 0.5\n"
+    )
+    behavior, rules = _rules(path)
+    rule = [r for r in rules if r.name == "idle-reloads"]
+    _, verdicts = Evaluator(ARENA, 2, 0, behavior, rule, True)(load_run(tiny.good).policy, tiny.good)
+    assert verdicts["idle-reloads"]["triggers"] == 0 and verdicts["idle-reloads"]["passed"] is False
+
+
 def test_critic_warmup_trains_only_the_value_head(tiny, tmp_path):
     run = refine(
         tiny.good,

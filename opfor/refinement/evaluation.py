@@ -132,8 +132,15 @@ class Evaluator:
             result = evaluate_retention(
                 agent, self.behavior, self.arena, self.episodes, self.seed, rules=self.rules
             )
+            # A requirement never checked at a point is not met there: a policy must not pass the
+            # gate by avoiding the situation a rule is about (never moving forward, say).
             verdicts = {
-                r.name: {"rate": r.rate, "threshold": r.threshold, "passed": r.passed, "triggers": r.triggers}
+                r.name: {
+                    "rate": r.rate,
+                    "threshold": r.threshold,
+                    "passed": r.passed and r.triggers > 0,
+                    "triggers": r.triggers,
+                }
                 for r in result.rules
             }
             return result.summary, verdicts
