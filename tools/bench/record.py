@@ -4,8 +4,8 @@
 
 Records into a temporary directory with ``record_dataset`` (process start, rollouts, checksums,
 fsync'd atomic shard writes and metadata all inside the timed span), loads it back with every
-checksum verified, then runs ``../shared/bench/bare_pymunk.py --procs WORKERS`` in the same
-command, and prints one line:
+checksum verified, then runs ``../shared/bench/bare_pymunk.py --procs WORKERS`` with the default
+arena's ray and soldier counts in the same command, and prints one line:
 ``record steps=... workers=... wall_s=... cpu_s=... steps_per_s=... bare_steps_per_s=...
 ratio=... load_s=... peak_rss_mb=... dataset_mb=...``. ``cpu_s`` is the CPU time of the recorder
 and its workers (what the wall time would be times ``workers`` on an idle machine, and a figure
@@ -23,6 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from opfor.arena import ArenaConfig
 from opfor.data import load_dataset, record_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -31,9 +32,14 @@ FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 
 
 def bare_rate(procs: int) -> float:
-    """Aggregate steps/s of the bare pymunk loop over ``procs`` processes."""
+    """Aggregate steps/s of the bare pymunk loop over ``procs`` processes, with the arena's counts."""
+    config = ArenaConfig()
+    rays, soldiers = str(config.sensor.rays), str(config.soldiers.count)
     out = subprocess.run(
-        [sys.executable, str(BARE), "--procs", str(procs)], capture_output=True, text=True, check=True
+        [sys.executable, str(BARE), "--procs", str(procs), "--rays", rays, "--soldiers", soldiers],
+        capture_output=True,
+        text=True,
+        check=True,
     ).stdout
     return float(out.split("steps_per_s=")[1].split()[0])
 
