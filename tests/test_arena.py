@@ -14,7 +14,16 @@ import pytest
 
 from opfor.arena import ACTIONS, ENV_ID, ArenaConfig, KillBoxEnv, episode_seed, load_arena
 from opfor.arena.killbox import BACKWARD, FIRE, FORWARD, NOOP, RELOAD, TURN_LEFT
-from opfor.arena.raycast import HIT_ENEMY, HIT_FRIENDLY, HIT_NONE, HIT_WALL, box_walls, first_hit, ray_offsets
+from opfor.arena.raycast import (
+    HIT_ENEMY,
+    HIT_FRIENDLY,
+    HIT_NONE,
+    HIT_WALL,
+    box_walls,
+    first_hit,
+    ray_offsets,
+    sense,
+)
 
 ARENA_PATH = Path(__file__).resolve().parents[1] / "arenas" / "killbox.yaml"
 
@@ -219,6 +228,34 @@ def test_ray_kernel_agrees_with_pymunk_segment_queries():
                 assert shapes[q.shape] == (j if j >= 0 else -1), trial
                 assert t == pytest.approx(q.alpha * 30.0, abs=1e-6)
                 assert wall == (shapes[q.shape] == -1)
+
+
+@pytest.mark.parametrize("rays,fov", [(41, 120.0), (11, 120.0), (1, 0.0), (64, 360.0), (7, 300.0)])
+def test_sensor_answers_what_each_ray_hits_first(rays, fov):
+    # sense() skips soldiers a ray cannot reach; it must answer exactly what first_hit answers
+    # per ray, including soldiers at the edge of the range, crowds, and an agent inside a soldier.
+    rng = np.random.default_rng(rays)
+    walls = box_walls(100.0)
+    offsets = ray_offsets(rays, fov)
+    side = np.array([0, 1] * 60)
+    for trial in range(200):
+        px, py = rng.uniform(2, 98, 2)
+        heading = rng.uniform(-2 * np.pi, 2 * np.pi)
+        r = rng.uniform(5, 40, 120) if trial % 2 else np.full(120, 30.75 + rng.uniform(-0.01, 0.01))
+        a = rng.uniform(-np.pi, np.pi, 120)
+        sx, sy = px + r * np.cos(a), py + r * np.sin(a)
+        sx[0], sy[0] = px + 0.3, py
+        alive = rng.random(120) > 0.3
+        out = np.zeros(5 * rays + 2, dtype=np.float32)
+        sense(px, py, heading, offsets, 30.0, sx, sy, alive, side, 0.75, walls, out)
+        for i, off in enumerate(offsets):
+            t, j, wall = first_hit(
+                px, py, math.cos(heading + off), math.sin(heading + off), 30.0, sx, sy, alive, 0.75, walls
+            )
+            expected = np.zeros(5, dtype=np.float32)
+            expected[0] = t / 30.0
+            expected[4 if wall else (2 + side[j] if j >= 0 else 1)] = 1.0
+            np.testing.assert_array_equal(out[5 * i : 5 * i + 5], expected, err_msg=f"trial {trial} ray {i}")
 
 
 def test_hit_classes_constants_match_one_hot_order():

@@ -60,20 +60,85 @@ def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragm
 
 @njit(cache=True)
 def sense(px, py, heading, offsets, max_range, sx, sy, alive, side, radius, walls, out):  # pragma: no cover
-    """Write each ray's [distance/range, none, enemy, friendly, wall] into ``out[5*i : 5*i+5]``."""
-    for i in range(offsets.shape[0]):
+    """Write each ray's [distance/range, none, enemy, friendly, wall] into ``out[5*i : 5*i+5]``.
+
+    Same answers as :func:`first_hit` per ray, but each soldier is tested only against the rays
+    that can reach it: one out of range never, one in range only on the rays within its angular
+    radius (plus one ray of margin either side). With 41 rays and 100 soldiers that is a few
+    hundred ray/circle tests instead of 4,100.
+    """
+    n = offsets.shape[0]
+    best = np.full(n, max_range)
+    best_j = np.full(n, -1)
+    r2 = radius * radius
+    # Margin on the cut: a soldier that far away cannot be hit before max_range, rounding included.
+    reach = max_range + 2.0 * radius
+    spacing = (offsets[0] - offsets[n - 1]) / (n - 1) if n > 1 else 0.0
+    for j in range(sx.shape[0]):
+        if not alive[j]:
+            continue
+        ox = sx[j] - px
+        oy = sy[j] - py
+        d2 = ox * ox + oy * oy
+        if d2 > reach * reach:
+            continue
+        lo = 0
+        hi = n - 1
+        if spacing > 0.0 and d2 > r2:
+            rel = math.atan2(oy, ox) - heading
+            rel = math.atan2(math.sin(rel), math.cos(rel))
+            half_width = math.asin(radius / math.sqrt(d2))
+            # Near the back of a wide field of view the interval could wrap: test every ray there.
+            if abs(rel) + half_width + spacing < math.pi:
+                lo = max(0, math.floor((offsets[0] - rel - half_width) / spacing) - 1)
+                hi = min(n - 1, math.ceil((offsets[0] - rel + half_width) / spacing) + 1)
+        for i in range(lo, hi + 1):
+            a = heading + offsets[i]
+            dx = math.cos(a)
+            dy = math.sin(a)
+            proj = ox * dx + oy * dy
+            if proj <= 0.0 or proj - radius > best[i]:
+                continue
+            perp2 = d2 - proj * proj
+            if perp2 >= r2:
+                continue
+            t = proj - math.sqrt(r2 - perp2)
+            if t < 0.0:
+                t = 0.0
+            if t < best[i]:
+                best[i] = t
+                best_j[i] = j
+    for i in range(n):
         a = heading + offsets[i]
-        t, j, wall = first_hit(px, py, math.cos(a), math.sin(a), max_range, sx, sy, alive, radius, walls)
+        dx = math.cos(a)
+        dy = math.sin(a)
+        t = best[i]
+        wall = False
+        for k in range(walls.shape[0]):
+            ax = walls[k, 0]
+            ay = walls[k, 1]
+            ex = walls[k, 2] - ax
+            ey = walls[k, 3] - ay
+            denom = dx * ey - dy * ex
+            if denom == 0.0:
+                continue
+            qx = ax - px
+            qy = ay - py
+            tw = (qx * ey - qy * ex) / denom
+            u = (qx * dy - qy * dx) / denom
+            if tw >= 0.0 and 0.0 <= u <= 1.0 and tw < t:
+                t = tw
+                wall = True
         base = 5 * i
         out[base] = t / max_range
         out[base + 1] = 0.0
         out[base + 2] = 0.0
         out[base + 3] = 0.0
         out[base + 4] = 0.0
-        if j >= 0:
-            out[base + 2 + side[j]] = 1.0
-        elif wall:
+        if wall:
             out[base + 4] = 1.0
+        elif best_j[i] >= 0:
+            out[base + 2 + side[best_j[i]]] = 1.0
         else:
             out[base + 1] = 1.0
 
