@@ -16,29 +16,23 @@ HIT_NONE, HIT_ENEMY, HIT_FRIENDLY, HIT_WALL = 0, 1, 2, 3
 
 
 @njit(cache=True, fastmath=False)
-def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragma: no cover - compiled
-    """Distance and target of the first thing on a ray: (t, soldier index or -1, hit a wall)."""
-    best = max_range
-    best_j = -1
-    wall = False
+def circle_entry(ox, oy, dx, dy, radius, best):  # pragma: no cover - compiled
+    """Distance along a ray to a circle centred (ox, oy) from its origin, if nearer than ``best``; else -1."""
+    proj = ox * dx + oy * dy
+    if proj <= 0.0 or proj - radius > best:
+        return -1.0
     r2 = radius * radius
-    for j in range(sx.shape[0]):
-        if not alive[j]:
-            continue
-        ox = sx[j] - px
-        oy = sy[j] - py
-        proj = ox * dx + oy * dy
-        if proj <= 0.0 or proj - radius > best:
-            continue
-        perp2 = ox * ox + oy * oy - proj * proj
-        if perp2 >= r2:
-            continue
-        t = proj - math.sqrt(r2 - perp2)
-        if t < 0.0:
-            t = 0.0
-        if t < best:
-            best = t
-            best_j = j
+    perp2 = ox * ox + oy * oy - proj * proj
+    if perp2 >= r2:
+        return -1.0
+    t = max(proj - math.sqrt(r2 - perp2), 0.0)
+    return t if t < best else -1.0
+
+
+@njit(cache=True, fastmath=False)
+def wall_entry(px, py, dx, dy, walls, best):  # pragma: no cover - compiled
+    """Distance along a ray to the nearest wall segment nearer than ``best``: (t, hit a wall)."""
+    wall = False
     for k in range(walls.shape[0]):
         ax = walls[k, 0]
         ay = walls[k, 1]
@@ -53,9 +47,23 @@ def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragm
         u = (qx * dy - qy * dx) / denom
         if t >= 0.0 and 0.0 <= u <= 1.0 and t < best:
             best = t
-            best_j = -1
             wall = True
-    return best, best_j, wall and best_j == -1
+    return best, wall
+
+
+@njit(cache=True, fastmath=False)
+def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragma: no cover - compiled
+    """Distance and target of the first thing on a ray: (t, soldier index or -1, hit a wall)."""
+    best = max_range
+    best_j = -1
+    for j in range(sx.shape[0]):
+        if alive[j]:
+            t = circle_entry(sx[j] - px, sy[j] - py, dx, dy, radius, best)
+            if t >= 0.0:
+                best = t
+                best_j = j
+    best, wall = wall_entry(px, py, dx, dy, walls, best)
+    return best, -1 if wall else best_j, wall
 
 
 @njit(cache=True)
@@ -94,41 +102,13 @@ def sense(px, py, heading, offsets, max_range, sx, sy, alive, side, radius, wall
                 hi = min(n - 1, math.ceil((offsets[0] - rel + half_width) / spacing) + 1)
         for i in range(lo, hi + 1):
             a = heading + offsets[i]
-            dx = math.cos(a)
-            dy = math.sin(a)
-            proj = ox * dx + oy * dy
-            if proj <= 0.0 or proj - radius > best[i]:
-                continue
-            perp2 = d2 - proj * proj
-            if perp2 >= r2:
-                continue
-            t = proj - math.sqrt(r2 - perp2)
-            if t < 0.0:
-                t = 0.0
-            if t < best[i]:
+            t = circle_entry(ox, oy, math.cos(a), math.sin(a), radius, best[i])
+            if t >= 0.0:
                 best[i] = t
                 best_j[i] = j
     for i in range(n):
         a = heading + offsets[i]
-        dx = math.cos(a)
-        dy = math.sin(a)
-        t = best[i]
-        wall = False
-        for k in range(walls.shape[0]):
-            ax = walls[k, 0]
-            ay = walls[k, 1]
-            ex = walls[k, 2] - ax
-            ey = walls[k, 3] - ay
-            denom = dx * ey - dy * ex
-            if denom == 0.0:
-                continue
-            qx = ax - px
-            qy = ay - py
-            tw = (qx * ey - qy * ex) / denom
-            u = (qx * dy - qy * dx) / denom
-            if tw >= 0.0 and 0.0 <= u <= 1.0 and tw < t:
-                t = tw
-                wall = True
+        t, wall = wall_entry(px, py, math.cos(a), math.sin(a), walls, best[i])
         base = 5 * i
         out[base] = t / max_range
         out[base + 1] = 0.0
