@@ -1,0 +1,103 @@
+"""The continuous-control tasks of ``opfor col``: names a user types, each a gymnasium env with a Box action.
+
+- ``lunar-dense``: ``LunarLanderContinuous-v3``, its own shaped reward at every step;
+- ``lunar-sparse``: the same episodes, but the episode's summed reward is given at its last step
+  only (:class:`SparseEpisodeReward`), the paper's sparse setting;
+- ``killbox-continuous``: ``opfor/KillBoxContinuous-v0``, the kill-box with a continuous action;
+- any other gymnasium id whose action space is a ``Box``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from opfor.errors import OpforError, did_you_mean
+
+
+class SparseEpisodeReward(gym.Wrapper):
+    """Withholds the reward until the episode ends, then gives the episode's sum at that last step."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self._total = 0.0
+
+    def reset(self, **kwargs):
+        self._total = 0.0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._total += float(reward)
+        info = {**info, "dense_reward": float(reward)}
+        if terminated or truncated:
+            return obs, self._total, terminated, truncated, info
+        return obs, 0.0, terminated, truncated, info
+
+
+@dataclass(frozen=True)
+class Task:
+    """A named task: the gymnasium id it makes, and whether its reward is made sparse."""
+
+    name: str
+    env_id: str
+    sparse: bool = False
+    doc: str = ""
+
+
+TASKS: dict[str, Task] = {
+    t.name: t
+    for t in (
+        Task("lunar-dense", "LunarLanderContinuous-v3", doc="LunarLanderContinuous-v3, its dense reward"),
+        Task(
+            "lunar-sparse",
+            "LunarLanderContinuous-v3",
+            sparse=True,
+            doc="LunarLanderContinuous-v3, the episode's summed reward at its last step only",
+        ),
+        Task("killbox-continuous", "opfor/KillBoxContinuous-v0", doc="the kill-box with a Box action"),
+    )
+}
+
+
+def _register_opfor_ids(env_id: str) -> None:
+    # Importing the arena costs pymunk and numba: only for the ids that need it.
+    if env_id.startswith("opfor/"):
+        from opfor.arena import register_envs
+
+        register_envs()
+
+
+def resolve_task(name: str) -> Task:
+    """The task called ``name``: a shipped one, or any registered gymnasium id (checked when made)."""
+    if name in TASKS:
+        return TASKS[name]
+    _register_opfor_ids(name)
+    if name in gym.registry:
+        return Task(name, name)
+    raise OpforError(
+        f"unknown task '{name}'{did_you_mean(name, [*TASKS, *gym.registry])}; "
+        f"use one of {', '.join(TASKS)} or a registered gymnasium id with a Box action space"
+    )
+
+
+def make_task_env(name: str, **kwargs) -> gym.Env:
+    """A fresh env of task ``name``; refuses a task whose action space is not a ``Box``."""
+    task = resolve_task(name)
+    _register_opfor_ids(task.env_id)
+    try:
+        env = gym.make(task.env_id, **kwargs)
+    except gym.error.DependencyNotInstalled as exc:
+        raise OpforError(f"task '{name}' needs a package that is not installed: {exc}") from None
+    except gym.error.Error as exc:
+        raise OpforError(f"task '{name}': gymnasium cannot make '{task.env_id}': {exc}") from None
+    if not isinstance(env.action_space, spaces.Box) or not np.issubdtype(env.action_space.dtype, np.floating):
+        env.close()
+        raise OpforError(
+            f"task '{name}' has a {type(env.action_space).__name__} action space; "
+            "Cycle-of-Learning needs continuous actions (a gymnasium Box)"
+        )
+    return SparseEpisodeReward(env) if task.sparse else env
