@@ -24,7 +24,7 @@ COMMAND_MODULES: dict[str, tuple[str, ...]] = {
     "opfor.cli_authoring": ("validate", "run", "show"),
     "opfor.cli_data": ("record", "dataset"),
     "opfor.cli_policies": ("clone", "eval", "export"),
-    "opfor.cli_refine": ("refine",),
+    "opfor.refinement.cli": ("refine",),
     "opfor.cli_retention": ("retention",),
     "opfor.cli_inspect": ("inspect",),
 }

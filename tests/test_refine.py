@@ -26,8 +26,7 @@ from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.errors import OpforError
 from opfor.policies import load_run
-from opfor.refine import refine
-from opfor.refinement import EvalPoint, RefineConfig, choose, load_refine_config, with_overrides
+from opfor.refinement import EvalPoint, RefineConfig, choose, load_refine_config, refine, with_overrides
 from opfor.typedconfig import to_plain
 
 ROOT = Path(__file__).resolve().parents[1]

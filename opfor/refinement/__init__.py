@@ -1,11 +1,20 @@
-"""The pieces of ``opfor refine`` (:mod:`opfor.refine`): settings, PPO subclass, evaluation points, gate.
+"""The refinement stage, ``opfor refine``: PPO from a cloned run to a refined run, keeping what was authored.
 
-- :mod:`opfor.refinement.config`: :class:`RefineConfig` and its YAML loader;
-- :mod:`opfor.refinement.ppo`: :class:`RefinePPO` (critic warm-up, interleaved BC) and :class:`BCRegulariser`;
-- :mod:`opfor.refinement.evaluation`: :class:`EvalPoint`, :class:`Evaluator`, the gate :func:`choose`;
-- :mod:`opfor.refinement.progress`: the progress bar and evaluation lines.
+One module per idea:
+
+- :mod:`~opfor.refinement.loop`: :func:`refine` and the training loop (evaluation points, checkpoints);
+- :mod:`~opfor.refinement.plan`: what a run works with (source, arena, dataset, behavior, rules);
+- :mod:`~opfor.refinement.model`: the PPO model built for it (arenas, penalty, clone weights, BC);
+- :mod:`~opfor.refinement.ppo`: :class:`RefinePPO` (critic warm-up, interleaved BC), :class:`BCRegulariser`;
+- :mod:`~opfor.refinement.penalty`: the retention penalty on the training reward;
+- :mod:`~opfor.refinement.evaluation`: :class:`EvalPoint`, :class:`Evaluator`, the gate :func:`choose`, tests;
+- :mod:`~opfor.refinement.checkpoints`: resumable checkpoints and what resuming requires;
+- :mod:`~opfor.refinement.config`: :class:`RefineConfig` and its YAML loader;
+- :mod:`~opfor.refinement.progress`: the progress bar and evaluation lines;
+- :mod:`~opfor.refinement.cli`: the ``opfor refine`` command.
 """
 
+from opfor.refinement.checkpoints import resume_config
 from opfor.refinement.config import (
     BCConfig,
     CriticWarmupConfig,
@@ -18,6 +27,7 @@ from opfor.refinement.config import (
     with_overrides,
 )
 from opfor.refinement.evaluation import EvalPoint, Evaluator, Selection, choose
+from opfor.refinement.loop import refine
 
 __all__ = [
     "BCConfig",
@@ -32,5 +42,7 @@ __all__ = [
     "check_config",
     "choose",
     "load_refine_config",
+    "refine",
+    "resume_config",
     "with_overrides",
 ]

@@ -17,10 +17,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from opfor.arena import ArenaConfig
-from opfor.behavior import Behavior
-from opfor.evaluate import rollout, summarize
+from opfor.arena import VOCABULARY, ArenaConfig
+from opfor.behavior import Behavior, load_behavior
+from opfor.evaluate import BehaviorAgent, rollout, summarize
 from opfor.policies import OpforPolicy, PolicyAgent, Run
+from opfor.refinement.config import EvalConfig
+
+EVALUATIONS = "evaluations.csv"
 
 # evaluations.csv column for each summarize() key
 CSV_COLUMNS = {
@@ -146,6 +149,35 @@ class Evaluator:
             return result.summary, verdicts
         finally:
             policy.set_training_mode(was_training)
+
+
+def final_tests(
+    policy: OpforPolicy, path: Path, arena: ArenaConfig, behavior: Behavior | None, rules: list, e: EvalConfig
+) -> dict[bool, dict[str, Any]]:
+    """The chosen policy's test on ``e.final_episodes`` of ``e.final_seed``, keyed by ``deterministic``.
+
+    In the evaluation mode the run selected with, and in the other mode beside it: PPO optimises
+    the sampled policy; the most probable action is what 'opfor eval' scores.
+    """
+    tests = {}
+    for deterministic in (e.deterministic, not e.deterministic):
+        test_eval = Evaluator(arena, e.final_episodes, e.final_seed, behavior, rules, deterministic)
+        summary, verdicts = test_eval(policy, path)
+        tests[deterministic] = {
+            "episodes": e.final_episodes,
+            "seed": e.final_seed,
+            "deterministic": deterministic,
+            **summary,
+            "retention": verdicts,
+        }
+    return tests
+
+
+def behavior_reference(behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int) -> dict[str, Any]:
+    """The authored behavior's summary on the test's episodes (a fresh copy, so no state carries over)."""
+    fresh = load_behavior(behavior.source, VOCABULARY)
+    ref = summarize(rollout(BehaviorAgent(fresh), arena, episodes, seed))
+    return {"behavior": fresh.name, "path": fresh.source, "sha256": fresh.sha256, **ref}
 
 
 @dataclass(frozen=True)

@@ -137,7 +137,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The RefineConfig the options ask for: defaults, or the resumed run's, or --config, then the options."""
-    from opfor.refine import resume_config
+    from opfor.refinement.checkpoints import resume_config
     from opfor.refinement.config import RefineConfig, check_config, load_refine_config, with_overrides
 
     if args.config:
@@ -167,7 +167,7 @@ def _check_option(flag: str, key: str, value: Any) -> None:
 
 def cmd_refine(args: argparse.Namespace) -> int:
     """Run the refinement, print the chosen policy's test beside the authored behavior's."""
-    from opfor.refine import refine
+    from opfor.refinement.loop import refine
 
     config = config_from_args(args)
     run = refine(

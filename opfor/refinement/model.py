@@ -1,0 +1,101 @@
+"""The PPO model a refinement trains: arenas, reward shaping, the clone's weights and the BC regulariser.
+
+:func:`build_model` makes a :class:`~opfor.refinement.ppo.RefinePPO` over ``config.envs``
+kill-boxes seen through the policy's history window (:func:`opfor.policies.make_env`), with the
+``retain.penalty`` wrapper when asked for, loads the source run's policy *and* value weights, and
+attaches the BC regulariser when a dataset is used.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+
+from opfor.errors import OpforError
+from opfor.policies import OpforPolicy, make_env
+from opfor.refinement.plan import Plan
+from opfor.refinement.ppo import BCRegulariser, RefinePPO, bc_rows
+
+
+def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
+    """The model of ``plan``, its arenas seeded for a (re)start at ``start`` decisions."""
+    cfg = plan.config
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    # A resumed run reseeds from the step count so its new episodes differ from the first start's.
+    seed = cfg.seed + start
+    env = make_env(
+        plan.policy_config,
+        cfg.envs,
+        arena=plan.arena,
+        seed=seed,
+        subprocess=cfg.subprocess,
+        wrapper=_penalty_wrapper(plan),
+    )
+    p = cfg.ppo
+    model = RefinePPO(
+        OpforPolicy,
+        env,
+        # SB3 calls a schedule with the fraction of the run left; resumed runs keep their place.
+        learning_rate=(lambda left: p.learning_rate * left) if p.anneal_lr else p.learning_rate,
+        n_steps=p.n_steps,
+        batch_size=p.batch_size,
+        n_epochs=p.n_epochs,
+        gamma=p.gamma,
+        gae_lambda=p.gae_lambda,
+        clip_range=p.clip_range,
+        normalize_advantage=p.normalize_advantage,
+        ent_coef=p.ent_coef,
+        vf_coef=p.vf_coef,
+        max_grad_norm=p.max_grad_norm,
+        target_kl=p.target_kl or None,
+        policy_kwargs={"policy_config": plan.policy_config.to_dict()},
+        tensorboard_log=str(tb_dir),
+        seed=seed,
+        device="cpu",
+        verbose=0,
+        # From scratch the policy is random: a critic trained for it alone would be wasted steps.
+        critic_warmup_steps=0 if cfg.from_scratch else cfg.critic_warmup.steps,
+        critic_warmup_lr=cfg.critic_warmup.learning_rate,
+    )
+    if plan.source is not None:
+        model.policy.load_state_dict(plan.source.policy.state_dict())
+    if plan.dataset is not None:
+        model.bc = _regulariser(plan, model.policy)
+    return model
+
+
+def _penalty_wrapper(plan: Plan) -> Callable | None:
+    cfg = plan.config
+    if cfg.retain.penalty <= 0:
+        return None
+    from opfor.refinement.penalty import RetentionPenalty, penalised_rules
+
+    rules = penalised_rules(plan.rules)
+    if not rules:
+        raise OpforError(
+            "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
+            hint="name a per-decision rule (one with when/expect) in --retain",
+        )
+    behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
+    return lambda env: RetentionPenalty(env, rules, behavior, penalty, arena)
+
+
+def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:
+    from opfor.clone import WindowSource
+
+    cfg, ds = plan.config, plan.dataset
+    source = WindowSource(ds, plan.policy_config.frames, cfg.ppo.gamma)
+    per_update = cfg.bc.batches or max(1, cfg.rollout_size // cfg.ppo.batch_size)
+    rows = source.rows(ds.train_episodes)
+    if cfg.bc.actions:
+        rows = bc_rows(source, rows, cfg.bc.actions, cfg.bc.context)
+        if len(rows) == 0:
+            raise OpforError(
+                f"{ds.path}: no training step of the dataset has the action(s) "
+                f"{', '.join(cfg.bc.actions)} that 'bc.actions' restricts BC to",
+                hint="name actions the recorded behavior takes, or leave bc.actions empty",
+            )
+    return BCRegulariser(policy, source, rows, cfg.bc, cfg.ppo.learning_rate, per_update, cfg.seed)
