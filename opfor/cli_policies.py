@@ -41,6 +41,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
     add_arena_option(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default 1, the fast choice when other jobs share the cores; 0: every core)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print metrics.json's summary as JSON at the end")
     p.set_defaults(func=cmd_clone)
@@ -99,8 +105,17 @@ def cmd_clone(args: argparse.Namespace) -> int:
     policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
     config = _fields(args, CloneConfig)
     arena = arena_from_args(args) if args.arena else None
+    if args.threads is not None and args.threads < 0:
+        raise OpforError(f"--threads must be at least 0, got {args.threads}")
     run = clone(
-        args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress
+        args.dataset,
+        args.out,
+        policy,
+        config,
+        arena=arena,
+        resume=args.resume,
+        progress=not args.no_progress,
+        threads=args.threads,
     )
     m = run.metrics
     if args.json:
@@ -131,7 +146,9 @@ def eval_source(
     agent: Agent
     if path.is_dir():
         from opfor.policies import PolicyAgent, arena_differences, check_spaces, load_run
+        from opfor.threads import use_torch_threads
 
+        use_torch_threads()  # one decision at a time: more threads only wait for each other
         run = load_run(path)
         arena = run.arena
         if arena_path:
@@ -170,9 +187,11 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
     from opfor.policies import load_run
+    from opfor.threads import use_torch_threads
 
     if args.check_steps < 0:
         raise OpforError(f"--check-steps must be at least 0, got {args.check_steps}")
+    use_torch_threads()
     run = load_run(args.run)
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape

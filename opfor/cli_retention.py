@@ -71,7 +71,9 @@ def cmd_retention(args: argparse.Namespace) -> int:
     thresholds = dict(parse_retain(text) for text in args.retain)
     behavior = load_checked_behavior(args.behavior)
     if any(path and Path(path).is_dir() for path in (args.policy, args.against)):
-        _one_inference_thread()
+        from opfor.threads import use_torch_threads
+
+        use_torch_threads()  # a rollout asks for one action at a time: more threads only wait
     from opfor.retention.check import load_source
 
     def source(spec: str | None):
@@ -92,15 +94,6 @@ def cmd_retention(args: argparse.Namespace) -> int:
     print_rule_table(report)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0 if report.passed else EXIT_RULE_FAILED
-
-
-def _one_inference_thread() -> None:
-    # A rollout asks the policy for one action at a time; torch's intra-op threads only contend
-    # for that (measured on the 2-core development machine under load: 9 ms per decision with
-    # 2 threads, 0.55 ms with 1).
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def print_rule_table(report) -> None:

@@ -56,6 +56,7 @@ from opfor.policies import (
     save_run,
     window_rows,
 )
+from opfor.threads import use_torch_threads
 from opfor.typedconfig import field
 
 CHECKPOINT = "checkpoint.pt"
@@ -315,8 +316,13 @@ def clone(
     resume: bool = False,
     progress: bool = True,
     on_epoch: EpochHook | None = None,
+    threads: int | None = None,
 ) -> Run:
-    """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``."""
+    """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
+
+    ``threads``: torch's CPU threads (default one, see :mod:`opfor.threads`; 0: every core).
+    """
+    use_torch_threads(threads)
     if isinstance(dataset, str | Path):
         dataset = load_dataset(dataset)
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()

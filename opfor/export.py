@@ -31,6 +31,7 @@ from opfor.arena import ACTIONS
 from opfor.errors import OpforError
 from opfor.policies import OpforPolicy, Run, load_run
 from opfor.policies.run import WINDOW_DOC
+from opfor.threads import onnx_session
 
 OPSET = 18
 
@@ -111,9 +112,7 @@ def _quiet_exporter():
 
 def onnx_actions(path: str | Path, windows: np.ndarray) -> np.ndarray:
     """Run an exported policy with onnxruntime on windows ``(B, frames, obs_dim)``; its actions."""
-    import onnxruntime as ort
-
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    session = onnx_session(str(path))
     return session.run(["action"], {"window": np.ascontiguousarray(windows, dtype=np.float32)})[0]
 
 

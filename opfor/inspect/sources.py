@@ -83,13 +83,12 @@ class PolicySource(Source):
     has_action_probs = True
 
     def __init__(self, path: Path, deterministic: bool = True, seed: int = 0):
-        import torch
-
         from opfor.policies import PolicyAgent, load_run
+        from opfor.threads import use_torch_threads
 
         # Inspection asks for one action at a time; more intra-op threads only contend for it
         # (docs/performance.md, Retention: 9 ms per decision with 2 threads, 0.55 ms with 1).
-        torch.set_num_threads(1)
+        use_torch_threads()
 
         run = load_run(path)
         self.path = path

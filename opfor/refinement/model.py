@@ -11,19 +11,17 @@ from __future__ import annotations
 from collections.abc import Callable
 from pathlib import Path
 
-import torch
-
 from opfor.errors import OpforError
 from opfor.policies import OpforPolicy, make_env
 from opfor.refinement.plan import Plan
 from opfor.refinement.ppo import BCRegulariser, RefinePPO, bc_rows
+from opfor.threads import use_torch_threads
 
 
 def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
     """The model of ``plan``, its arenas seeded for a (re)start at ``start`` decisions."""
     cfg = plan.config
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
+    use_torch_threads(cfg.threads)
     # A resumed run reseeds from the step count so its new episodes differ from the first start's.
     seed = cfg.seed + start
     env = make_env(
