@@ -111,6 +111,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         print_json(info)
         return 0
     console = Console(width=None if sys.stdout.isatty() else 120)
+    if info.get("kind") == "demonstrations":
+        _print_demonstrations(info, console)
+        return 0
     b, r, s = info["behavior"], info["returns"], info["split"]
     console.print(f"[bold]{info['path']}[/bold]  sha256 {info['sha256'][:16]}")
     console.print(
@@ -180,6 +183,48 @@ def cmd_info(args: argparse.Namespace) -> int:
     for e in cov["unobservable"]:
         console.print(f"not visible in labels (self-loop, line {e['line']}): {e['from']} → {e['to']}")
     return 0
+
+
+_BARS = " ▁▂▃▄▅▆▇█"
+
+
+def _sparkline(counts: list[int]) -> str:
+    top = max(counts) or 1
+    return "".join(_BARS[round(8 * c / top)] if c else "·" for c in counts)
+
+
+def _print_demonstrations(info: dict, console: Console) -> None:
+    """The demonstrations part of ``opfor dataset info``: demonstrator, returns, action histograms."""
+    d, r, task = info["demonstrator"], info["returns"], info["task"]
+    console.print(f"[bold]{info['path']}[/bold]  sha256 {info['sha256'][:16]}")
+    recipe = ", ".join(f"{k} {v}" for k, v in (d.get("recipe") or {}).items())
+    console.print(
+        f"demonstrations of {task['name']} ({task['env_id']}{', sparse reward' if task['sparse'] else ''}) "
+        f"by {d['name']}{f' ({recipe})' if recipe else ''}, seed {info['seed']}"
+    )
+    console.print(
+        f"{info['steps']:,} steps, {info['episodes']:,} episodes ({info['terminated']} terminated, "
+        f"{info['truncated']} truncated), {info['shards']} shards, {info['bytes'] / 2**20:.1f} MiB"
+    )
+    ci = f" ± {r['ci95']:.2f} (95% interval of the mean)" if r["ci95"] is not None else ""
+    console.print(
+        f"return: mean {r['mean']:.2f}{ci}  median {r['median']:.2f}  min {r['min']:.2f}  "
+        f"max {r['max']:.2f}  std {r['std']:.2f}"
+    )
+    t = Table(title="continuous actions (histogram over the action space's range, 10 bins)")
+    for col in ("action", "range", "mean", "std", "min", "max", "histogram"):
+        t.add_column(col, justify="left" if col in ("action", "histogram") else "right")
+    for a in info["actions"]:
+        t.add_row(
+            a["name"],
+            f"[{a['low']:g}, {a['high']:g}]",
+            f"{a['mean']:.3f}",
+            f"{a['std']:.3f}",
+            f"{a['min']:.3f}",
+            f"{a['max']:.3f}",
+            _sparkline(a["histogram"]["counts"]),
+        )
+    console.print(t)
 
 
 def cmd_split(args: argparse.Namespace) -> int:

@@ -13,7 +13,15 @@ from typing import Any
 import numpy as np
 
 from opfor.behavior import Behavior, StateMachine
-from opfor.data.store import META, Dataset, load_dataset, make_split, return_stats, write_json_atomic
+from opfor.data.store import (
+    DEMONSTRATIONS,
+    META,
+    Dataset,
+    load_dataset,
+    make_split,
+    return_stats,
+    write_json_atomic,
+)
 
 
 def declared_transitions(behavior: Behavior) -> list[dict[str, Any]] | None:
@@ -91,8 +99,76 @@ def _coverage(declared: list[dict[str, Any]], labels: tuple[str, ...], changes: 
     }
 
 
+HISTOGRAM_BINS = 10
+
+
+def action_histograms(actions: np.ndarray, low: np.ndarray, high: np.ndarray, names: list[str]) -> list[dict]:
+    """Per action dimension: its range, mean, std and a histogram over the action space's bounds."""
+    rows = []
+    for i, name in enumerate(names):
+        a = actions[:, i].astype(np.float64)
+        lo, hi = float(low[i]), float(high[i])
+        if not (np.isfinite(lo) and np.isfinite(hi)):
+            lo, hi = float(a.min()), float(a.max())
+        counts, edges = np.histogram(a, bins=HISTOGRAM_BINS, range=(lo, hi if hi > lo else lo + 1.0))
+        rows.append(
+            {
+                "name": name,
+                "low": float(low[i]),
+                "high": float(high[i]),
+                "mean": float(a.mean()),
+                "std": float(a.std()),
+                "min": float(a.min()),
+                "max": float(a.max()),
+                "histogram": {"edges": edges.tolist(), "counts": counts.tolist()},
+            }
+        )
+    return rows
+
+
+def _demonstrations_info(ds: Dataset) -> dict[str, Any]:
+    meta = ds.meta
+    terminated = sum(1 for s in ds.shards for e in s.episode_rows if e[4])
+    returns = ds.episode_returns
+    space = ds.action_space
+    actions = np.concatenate([np.asarray(s.actions) for s in ds.shards])
+    n = len(returns)
+    return {
+        "kind": ds.kind,
+        "path": str(ds.path),
+        "sha256": ds.sha256,
+        "task": meta["task"],
+        "demonstrator": meta["demonstrator"],
+        "behavior": None
+        if not meta.get("behavior")
+        else {k: meta["behavior"][k] for k in ("name", "kind", "source", "sha256")},
+        "seed": meta["recording"]["seed"],
+        "versions": meta["versions"],
+        "steps": ds.num_steps,
+        "episodes": ds.num_episodes,
+        "shards": len(ds.shards),
+        "bytes": sum(f.stat().st_size for f in ds.path.rglob("*") if f.is_file()),
+        "episode_length": {
+            "mean": float(ds.episode_lengths.mean()),
+            "min": int(ds.episode_lengths.min()),
+            "max": int(ds.episode_lengths.max()),
+        },
+        "terminated": terminated,
+        "truncated": ds.num_episodes - terminated,
+        "returns": {
+            **return_stats(returns.tolist()),
+            # Normal-approximation 95% interval of the mean (sample std).
+            "ci95": float(1.96 * returns.std(ddof=1) / np.sqrt(n)) if n > 1 else None,
+        },
+        "actions": action_histograms(actions, space.low, space.high, list(ds.action_names)),
+        "recording": meta.get("timing"),
+    }
+
+
 def dataset_info(ds: Dataset) -> dict[str, Any]:
     """Everything ``opfor dataset info`` shows, as a JSON-ready dict."""
+    if ds.kind == DEMONSTRATIONS:
+        return _demonstrations_info(ds)
     meta = ds.meta
     label_action, changes, firsts = _counts(ds)
     actions = label_action.sum(axis=0)

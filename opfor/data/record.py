@@ -43,6 +43,7 @@ from opfor.data.store import (
     META,
     SHARD_JSON,
     SHARDS,
+    Column,
     Shard,
     check_shard,
     check_test_fraction,
@@ -316,7 +317,9 @@ def _locked(out: Path) -> Iterator[None]:
         yield
 
 
-def _scan_shards(shards_dir: Path, shard_episodes: int, log: Log) -> dict[int, dict[str, Any]]:
+def _scan_shards(
+    shards_dir: Path, shard_episodes: int, log: Log, schema: tuple[Column, ...] = COLUMNS
+) -> dict[int, dict[str, Any]]:
     """The whole, valid shards already on disk; leftovers, damaged and trimmed shards are removed."""
     done: dict[int, dict[str, Any]] = {}
     if not shards_dir.is_dir():
@@ -328,7 +331,7 @@ def _scan_shards(shards_dir: Path, shard_episodes: int, log: Log) -> dict[int, d
         if not d.name.startswith("shard-"):
             continue
         try:
-            info = check_shard(d)
+            info = check_shard(d, schema=schema)
         except OpforError as exc:
             log(f"{exc.diagnostics[0]}; re-recording it")
             shutil.rmtree(d)

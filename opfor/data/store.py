@@ -65,6 +65,25 @@ COLUMNS: tuple[Column, ...] = (
 )
 STEP_COLUMNS = tuple(c.name for c in COLUMNS if c.per == "step")
 
+DEMONSTRATIONS = "demonstrations"
+"""``meta["kind"]`` of a dataset of demonstrations (``opfor col demos``); recordings have no kind."""
+
+DEMO_COLUMNS: tuple[Column, ...] = (
+    Column("obs", "float32", "step", "the observation the action was chosen from, (steps, *obs_shape)"),
+    Column("actions", "float32", "step", "the demonstrator's continuous action, (steps, act_dim)"),
+    Column("rewards", "float32", "step", "the task's reward of that step (sparse for a sparse task)"),
+    Column("terminated", "bool", "step", "the step ended the episode (the task's termination)"),
+    Column("truncated", "bool", "step", "the step ended the episode by the time limit"),
+    Column("episode", "int64", "step", "global episode id (episode k was reset with episode_seed(seed, k))"),
+    Column("step", "int32", "step", "index of the step within its episode"),
+    Column("final_obs", "float32", "episode", "the observation after each episode's last step"),
+)
+
+
+def columns_of(meta: dict[str, Any]) -> tuple[Column, ...]:
+    """The columns a dataset of this metadata stores: a recording's or demonstrations'."""
+    return DEMO_COLUMNS if meta.get("kind") == DEMONSTRATIONS else COLUMNS
+
 
 def shard_name(index: int) -> str:
     """The directory name of shard ``index``."""
@@ -124,11 +143,13 @@ def write_shard(
     columns: dict[str, np.ndarray],
     episodes: Sequence[Sequence[Any]],
     replace: bool = False,
+    schema: Sequence[Column] = COLUMNS,
 ) -> dict[str, Any]:
     """Write one shard atomically; returns its entry for ``meta.json`` (name, counts, sha256).
 
     ``episodes`` rows are ``[episode, start, stop, return, terminated]`` with rows local to the
     shard. With ``replace`` an existing shard of that index is swapped out (trimming the last one).
+    ``schema``: the columns to write (:func:`columns_of` the dataset's metadata).
     """
     name = shard_name(index)
     final = shards_dir / name
@@ -137,7 +158,7 @@ def write_shard(
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
     files = {}
-    for col in COLUMNS:
+    for col in schema:
         arr = np.ascontiguousarray(columns[col.name], dtype=col.dtype)
         fname = f"{col.name}.npy"
         with open(tmp / fname, "wb") as raw:
@@ -193,7 +214,11 @@ def _corrupt(path: Path, message: str, hint: str | None) -> OpforError:
 
 
 def check_shard(
-    shard_dir: Path, expected_sha256: str | None = None, verify: bool = True, hint: str | None = None
+    shard_dir: Path,
+    expected_sha256: str | None = None,
+    verify: bool = True,
+    hint: str | None = None,
+    schema: Sequence[Column] = COLUMNS,
 ) -> dict[str, Any]:
     """Validate a shard directory; its parsed ``shard.json``, or OpforError naming the bad file."""
     name = shard_dir.name
@@ -210,7 +235,7 @@ def check_shard(
         files = info["files"]
     except (ValueError, KeyError, TypeError):
         raise _corrupt(sj, f"shard '{name}' is corrupt: {SHARD_JSON} is not valid", hint) from None
-    for col in COLUMNS:
+    for col in schema:
         fname = f"{col.name}.npy"
         path = shard_dir / fname
         want = files.get(fname)
@@ -265,7 +290,14 @@ class Shard:
     events: np.ndarray
     final_obs: np.ndarray
 
-    def __init__(self, index: int, path: Path, info: dict[str, Any], hint: str | None = None):
+    def __init__(
+        self,
+        index: int,
+        path: Path,
+        info: dict[str, Any],
+        hint: str | None = None,
+        schema: Sequence[Column] = COLUMNS,
+    ):
         self.index = index
         self.path = path
         self.name = path.name
@@ -273,7 +305,8 @@ class Shard:
         self.num_steps: int = info["steps"]
         self.episode_rows: list[list[Any]] = info["episodes"]
         self.num_episodes = len(self.episode_rows)
-        for col in COLUMNS:
+        self.schema = tuple(schema)
+        for col in schema:
             file = path / f"{col.name}.npy"
             try:
                 arr = np.load(file, mmap_mode="r", allow_pickle=False)
@@ -291,7 +324,7 @@ class Shard:
 
     def columns(self) -> dict[str, np.ndarray]:
         """Every column by name (memory maps)."""
-        return {c.name: getattr(self, c.name) for c in COLUMNS}
+        return {c.name: getattr(self, c.name) for c in self.schema}
 
     def __len__(self) -> int:
         return self.num_steps
@@ -345,10 +378,13 @@ def config_sha256(plain: dict[str, Any]) -> str:
 def dataset_sha256(meta: dict[str, Any]) -> str:
     """The dataset's identity: its recording settings and every shard's checksum (not the split)."""
     r = meta["recording"]
+    if meta.get("kind") == DEMONSTRATIONS:
+        made_by = {"task": meta["task"]["name"], "demonstrator": meta["demonstrator"]["sha256"]}
+    else:
+        made_by = {"behavior": meta["behavior"]["sha256"], "arena": meta["arena"]["sha256"]}
     ident = {
         "format_version": meta["format_version"],
-        "behavior": meta["behavior"]["sha256"],
-        "arena": meta["arena"]["sha256"],
+        **made_by,
         "seed": r["seed"],
         "shard_episodes": r["shard_episodes"],
         "shards": [s["sha256"] for s in meta["shards"]],
@@ -417,6 +453,8 @@ def read_meta(path: Path) -> dict[str, Any]:
 def resume_hint(meta: dict[str, Any], path: Path) -> str:
     """The command that finishes or repairs this dataset."""
     r = meta["recording"]
+    if meta.get("kind") == DEMONSTRATIONS:
+        return f"re-record it with: {r['command']} --resume"
     arena = f" --arena {meta['arena']['source']}" if meta["arena"].get("source") else ""
     return (
         f"re-record it with: opfor record {meta['behavior']['source']} --out {path}{arena} "
@@ -436,10 +474,14 @@ class Dataset:
         self.meta = meta
         self.sha256: str = meta["sha256"]
         self.shards = shards
-        self.arena = arena_from_plain(meta["arena"]["config"], f"{path / META} (arena)")
+        self.kind: str = meta.get("kind", "recording")
+        self.step_columns = tuple(c.name for c in columns_of(meta) if c.per == "step")
+        # Demonstrations on a task other than the kill-box have no arena and no behavior.
+        arena = meta.get("arena")
+        self.arena = arena_from_plain(arena["config"], f"{path / META} (arena)") if arena else None
         self.observation_space = space_from_json(meta["spaces"]["observation"])
         self.action_space = space_from_json(meta["spaces"]["action"])
-        self.label_names: tuple[str, ...] = tuple(meta["behavior"]["labels"])
+        self.label_names: tuple[str, ...] = tuple((meta.get("behavior") or {}).get("labels", ()))
         self.action_names: tuple[str, ...] = tuple(meta["spaces"]["action"]["names"])
         self.offsets = np.cumsum([0, *(s.num_steps for s in shards)])
         self.num_steps = int(self.offsets[-1])
@@ -473,7 +515,7 @@ class Dataset:
         """Episode ``k``'s step columns as memory-map views, plus its ``final_obs`` row."""
         ref = self.episodes[k]
         shard = self.shards[ref.shard]
-        out = {name: getattr(shard, name)[ref.start : ref.stop] for name in STEP_COLUMNS}
+        out = {name: getattr(shard, name)[ref.start : ref.stop] for name in self.step_columns}
         out["final_obs"] = shard.final_obs[ref.episode - shard.first_episode]
         return out
 
@@ -487,8 +529,8 @@ class Dataset:
 
     def take(self, column: str, rows: np.ndarray) -> np.ndarray:
         """Gather one step column at global row indices (any order) into a new in-memory array."""
-        if column not in STEP_COLUMNS:
-            raise KeyError(f"unknown step column {column!r}; columns: {', '.join(STEP_COLUMNS)}")
+        if column not in self.step_columns:
+            raise KeyError(f"unknown step column {column!r}; columns: {', '.join(self.step_columns)}")
         rows = np.asarray(rows, dtype=np.int64)
         first = getattr(self.shards[0], column)
         out = np.empty((len(rows), *first.shape[1:]), dtype=first.dtype)
@@ -510,19 +552,20 @@ def load_dataset(path: str | Path, verify: bool = True) -> Dataset:
     hint = resume_hint(meta, path)
     if meta.get("status") != "complete":
         done = len(list((path / SHARDS).glob("shard-*")))
+        r = meta["recording"]
+        asked = f"{r['steps']} steps" if "steps" in r else f"{r['episodes']} episodes"
         raise OpforError(
             Diagnostic(
-                Location(str(path)),
-                f"the recording is unfinished ({done} shards written, "
-                f"{meta['recording']['steps']} steps requested)",
+                Location(str(path)), f"the recording is unfinished ({done} shards written, {asked} requested)"
             ),
             hint=hint.replace("re-record it", "finish it"),
         )
     shards = []
+    schema = columns_of(meta)
     for i, entry in enumerate(meta["shards"]):
         shard_dir = path / SHARDS / entry["name"]
-        info = check_shard(shard_dir, entry["sha256"], verify=verify, hint=hint)
-        shards.append(Shard(i, shard_dir, info, hint))
+        info = check_shard(shard_dir, entry["sha256"], verify=verify, hint=hint, schema=schema)
+        shards.append(Shard(i, shard_dir, info, hint, schema))
     if dataset_sha256(meta) != meta["sha256"]:
         raise OpforError(
             Diagnostic(Location(str(path / META)), f"{META} is corrupt: its sha256 does not match its shards")
