@@ -11,6 +11,8 @@ import gymnasium as gym
 import numpy as np
 import pymunk
 from gymnasium import spaces
+from numba import njit
+from pymunk._chipmunk_cffi import lib as _chipmunk
 
 from opfor.arena.config import ArenaConfig, load_arena
 from opfor.arena.percepts import PerceptReader
@@ -55,6 +57,17 @@ class EpisodeStats:
     dry_fires: int = 0
     wall_hits: int = 0
     reloads: int = 0
+
+
+@njit(cache=True)
+def _too_close(xs, ys, n, x, y, min_d2):  # pragma: no cover - compiled
+    """Whether (x, y) is nearer than sqrt(min_d2) to one of the first ``n`` points (numpy's arithmetic)."""
+    for i in range(n):
+        dx = xs[i] - x
+        dy = ys[i] - y
+        if dx * dx + dy * dy < min_d2:
+            return True
+    return False
 
 
 def episode_seed(seed: int, episode: int) -> int:
@@ -149,6 +162,14 @@ class KillBoxEnv(gym.Env):
         self.alive = np.zeros(c.soldiers.count, dtype=np.bool_)
         self._n_enemies = n_enemies
         self._obs = np.zeros(self.observation_space.shape, np.float32)
+        # Per action: (speed along the heading, turn per physics substep), computed once.
+        a = c.agent
+        turn = math.radians(a.turn_rate) * c.dt
+        self._motion = [(0.0, 0.0)] * len(ACTIONS)
+        self._motion[FORWARD] = (a.forward_speed, 0.0)
+        self._motion[BACKWARD] = (-a.backward_speed, 0.0)
+        self._motion[TURN_LEFT] = (0.0, turn)
+        self._motion[TURN_RIGHT] = (0.0, -turn)
         self.space: pymunk.Space | None = None
         self.stats = EpisodeStats()
         self.last_events = 0
@@ -159,22 +180,22 @@ class KillBoxEnv(gym.Env):
         s = self.config.soldiers
         lo, hi = s.wall_margin, self.config.size - s.wall_margin
         centre = self.config.size / 2
-        placed: list[tuple[float, float]] = []
-        xs = np.empty(0)
-        ys = np.empty(0)
+        xs = np.empty(s.count)
+        ys = np.empty(s.count)
+        placed = 0
         attempts = 0
-        while len(placed) < s.count:
+        while placed < s.count:
             batch = self.np_random.uniform(lo, hi, size=(64, 2))
             for x, y in batch.tolist():
                 attempts += 1
                 if (x - centre) ** 2 + (y - centre) ** 2 < s.spawn_clearance**2:
                     continue
-                if len(placed) and np.min((xs - x) ** 2 + (ys - y) ** 2) < s.min_spacing**2:
+                if placed and _too_close(xs, ys, placed, x, y, s.min_spacing**2):
                     continue
-                placed.append((x, y))
-                xs = np.append(xs, x)
-                ys = np.append(ys, y)
-                if len(placed) == s.count:
+                xs[placed] = x
+                ys[placed] = y
+                placed += 1
+                if placed == s.count:
                     break
             if attempts > 10_000 * max(s.count, 1):
                 raise RuntimeError(
@@ -196,13 +217,17 @@ class KillBoxEnv(gym.Env):
             wall.collision_type = _WALL
             wall.friction = 0.0
             space.add(wall)
-        self._soldier_shapes = []
-        for x, y in zip(self.soldier_x.tolist(), self.soldier_y.tolist(), strict=True):
-            shape = pymunk.Circle(space.static_body, c.soldiers.radius, offset=(x, y))
-            shape.collision_type = _SOLDIER
-            shape.friction = 0.0
-            self._soldier_shapes.append(shape)
-            space.add(shape)
+        static, radius = space.static_body, c.soldiers.radius
+        self._soldier_shapes = [
+            pymunk.Circle(static, radius, offset=xy)
+            for xy in zip(self.soldier_x.tolist(), self.soldier_y.tolist(), strict=True)
+        ]
+        # Chipmunk's setters directly: pymunk's property setters pass through a Python
+        # __setattr__ hook, and a reset makes a hundred of these shapes.
+        for shape in self._soldier_shapes:
+            _chipmunk.cpShapeSetCollisionType(shape._shape, _SOLDIER)
+            _chipmunk.cpShapeSetFriction(shape._shape, 0.0)
+        space.add(*self._soldier_shapes)
         body = pymunk.Body(1.0, float("inf"))
         body.position = position
         shape = pymunk.Circle(body, c.agent.radius)
@@ -212,6 +237,12 @@ class KillBoxEnv(gym.Env):
         space.on_collision(_AGENT, _WALL, begin=self._on_wall_contact)
         self.space = space
         self.agent = body
+        # The hot loop calls Chipmunk through pymunk's own cffi handles: the same C functions
+        # that Space.step and the Body properties call, without their Python bookkeeping
+        # (add/remove queues, post-step callbacks, attribute hooks), which cost more than the
+        # physics. Nothing is added or removed during a step, so that bookkeeping has nothing to do.
+        self._cp_space = space._space
+        self._cp_body = body._body
 
     def _on_wall_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         self._new_wall_contacts += 1
@@ -257,7 +288,7 @@ class KillBoxEnv(gym.Env):
 
     def _observe(self) -> np.ndarray:
         c = self.config
-        p = self.agent.position
+        p = _chipmunk.cpBodyGetPosition(self._cp_body)
         obs = self._obs
         sense(
             p.x,
@@ -338,16 +369,16 @@ class KillBoxEnv(gym.Env):
             reward = self._reload()
         elif not 0 <= a < len(ACTIONS):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        speed = c.agent.forward_speed if a == FORWARD else -c.agent.backward_speed if a == BACKWARD else 0.0
-        turn = math.radians(c.agent.turn_rate) * c.dt
-        turn = turn if a == TURN_LEFT else -turn if a == TURN_RIGHT else 0.0
-        body, space, dt = self.agent, self.space, c.dt
+        speed, turn = self._motion[a]
+        body, space, dt = self._cp_body, self._cp_space, c.dt
+        set_velocity, space_step = _chipmunk.cpBodySetVelocity, _chipmunk.cpSpaceStep
         self._new_wall_contacts = 0
+        heading = self.heading
         for _ in range(c.process_interval):
-            self.heading += turn
-            body.velocity = (speed * math.cos(self.heading), speed * math.sin(self.heading))
-            space.step(dt)
-        self.heading = math.remainder(self.heading, math.tau)
+            heading += turn
+            set_velocity(body, (speed * math.cos(heading), speed * math.sin(heading)))
+            space_step(space, dt)
+        self.heading = math.remainder(heading, math.tau)
         if self._new_wall_contacts:
             reward += c.rewards.wall_hit * self._new_wall_contacts
             self.stats.wall_hits += self._new_wall_contacts

@@ -29,7 +29,7 @@ def circle_entry(ox, oy, dx, dy, radius, best):  # pragma: no cover - compiled
     return t if t < best else -1.0
 
 
-@njit(cache=True, fastmath=False)
+@njit(cache=True, fastmath=False, error_model="numpy")
 def wall_entry(px, py, dx, dy, walls, best):  # pragma: no cover - compiled
     """Distance along a ray to the nearest wall segment nearer than ``best``: (t, hit a wall)."""
     wall = False
@@ -44,10 +44,11 @@ def wall_entry(px, py, dx, dy, walls, best):  # pragma: no cover - compiled
         qx = ax - px
         qy = ay - py
         t = (qx * ey - qy * ex) / denom
-        u = (qx * dy - qy * dx) / denom
-        if t >= 0.0 and 0.0 <= u <= 1.0 and t < best:
-            best = t
-            wall = True
+        if t >= 0.0 and t < best:
+            u = (qx * dy - qy * dx) / denom
+            if 0.0 <= u <= 1.0:
+                best = t
+                wall = True
     return best, wall
 
 
@@ -66,16 +67,22 @@ def first_hit(px, py, dx, dy, max_range, sx, sy, alive, radius, walls):  # pragm
     return best, -1 if wall else best_j, wall
 
 
-@njit(cache=True)
+@njit(cache=True, error_model="numpy")
 def sense(px, py, heading, offsets, max_range, sx, sy, alive, side, radius, walls, out):  # pragma: no cover
     """Write each ray's [distance/range, none, enemy, friendly, wall] into ``out[5*i : 5*i+5]``.
 
     Same answers as :func:`first_hit` per ray, but each soldier is tested only against the rays
     that can reach it: one out of range never, one in range only on the rays within its angular
     radius (plus one ray of margin either side). With 41 rays and 100 soldiers that is a few
-    hundred ray/circle tests instead of 4,100.
+    hundred ray/circle tests instead of 4,100. Each ray's direction is computed once.
     """
     n = offsets.shape[0]
+    cos_a = np.empty(n)
+    sin_a = np.empty(n)
+    for i in range(n):
+        a = heading + offsets[i]
+        cos_a[i] = math.cos(a)
+        sin_a[i] = math.sin(a)
     best = np.full(n, max_range)
     best_j = np.full(n, -1)
     r2 = radius * radius
@@ -93,22 +100,25 @@ def sense(px, py, heading, offsets, max_range, sx, sy, alive, side, radius, wall
         lo = 0
         hi = n - 1
         if spacing > 0.0 and d2 > r2:
+            # The soldier's bearing relative to the heading, wrapped into [-pi, pi] (a rounding
+            # error here moves the interval by far less than its one ray of margin).
             rel = math.atan2(oy, ox) - heading
-            rel = math.atan2(math.sin(rel), math.cos(rel))
+            while rel > math.pi:
+                rel -= 2.0 * math.pi
+            while rel < -math.pi:
+                rel += 2.0 * math.pi
             half_width = math.asin(radius / math.sqrt(d2))
             # Near the back of a wide field of view the interval could wrap: test every ray there.
             if abs(rel) + half_width + spacing < math.pi:
                 lo = max(0, math.floor((offsets[0] - rel - half_width) / spacing) - 1)
                 hi = min(n - 1, math.ceil((offsets[0] - rel + half_width) / spacing) + 1)
         for i in range(lo, hi + 1):
-            a = heading + offsets[i]
-            t = circle_entry(ox, oy, math.cos(a), math.sin(a), radius, best[i])
+            t = circle_entry(ox, oy, cos_a[i], sin_a[i], radius, best[i])
             if t >= 0.0:
                 best[i] = t
                 best_j[i] = j
     for i in range(n):
-        a = heading + offsets[i]
-        t, wall = wall_entry(px, py, math.cos(a), math.sin(a), walls, best[i])
+        t, wall = wall_entry(px, py, cos_a[i], sin_a[i], walls, best[i])
         base = 5 * i
         out[base] = t / max_range
         out[base + 1] = 0.0

@@ -9,6 +9,7 @@ last shard is cut after the episode that reaches it.
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
 import json
@@ -54,6 +55,7 @@ from opfor.data.store import (
     return_stats,
     shard_name,
     space_to_json,
+    sync_shard,
     write_json_atomic,
     write_shard,
 )
@@ -149,7 +151,8 @@ class ShardRecorder:
             if budget is not None and i >= budget:
                 break
         cols = {c.name: b[c.name][: (i if c.per == "step" else len(episodes))] for c in COLUMNS}
-        return write_shard(Path(plan.shards_dir), index, first, cols, episodes)
+        # The fsyncs are left to the recorder's _Syncer, off this process's critical path.
+        return write_shard(Path(plan.shards_dir), index, first, cols, episodes, sync=False)
 
 
 # -- worker processes ------------------------------------------------------------------------------
@@ -443,7 +446,38 @@ class _Progress:
 
 
 # -- running ---------------------------------------------------------------------------------------
-def _record_inline(plan: RecordingPlan, done: dict, steps: int, bar: _Progress) -> list[int]:
+class _Syncer:
+    """fsyncs finished shards on a thread of the recorder while the rollouts go on.
+
+    Workers write their shards without waiting for the disk (on the development machine an
+    fsync of a 50k-step shard waited ~0.3 s, a tenth of the shard's rollout), and the recorder
+    syncs each one as it comes in; after :meth:`stop`, :func:`record_dataset` syncs every shard
+    of the dataset again (cheap when already on disk, and where a failure is reported) before
+    ``meta.json`` calls it complete.
+    """
+
+    def __init__(self, shards_dir: Path):
+        self.shards_dir = shards_dir
+        self.queue: queue_mod.Queue[str | None] = queue_mod.Queue()
+        self.thread = threading.Thread(target=self._run, daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while (name := self.queue.get()) is not None:
+            with contextlib.suppress(OSError):  # the final pass syncs it again and reports
+                sync_shard(self.shards_dir / name)
+
+    def add(self, entry: dict[str, Any]) -> None:
+        """Sync this finished shard soon."""
+        self.queue.put(entry["name"])
+
+    def stop(self) -> None:
+        """Wait for the queued syncs to end."""
+        self.queue.put(None)
+        self.thread.join()
+
+
+def _record_inline(plan: RecordingPlan, done: dict, steps: int, bar: _Progress, syncer: _Syncer) -> list[int]:
     recorder = None
     cap = plan.shard_episodes * plan.arena.episode_steps
     recorded = []
@@ -451,11 +485,14 @@ def _record_inline(plan: RecordingPlan, done: dict, steps: int, bar: _Progress) 
         recorder = recorder or ShardRecorder(plan)
         for i in missing:
             done[i] = recorder.record(i, bar.advance, _budget(done, i, steps))
+            syncer.add(done[i])
             recorded.append(i)
     return recorded
 
 
-def _record_parallel(plan: RecordingPlan, done: dict, steps: int, workers: int, bar: _Progress) -> list[int]:
+def _record_parallel(
+    plan: RecordingPlan, done: dict, steps: int, workers: int, bar: _Progress, syncer: _Syncer
+) -> list[int]:
     ctx = mp.get_context("spawn")  # fork would copy numba's and rich's threads into the children
     progress = ctx.Queue()
     cap = plan.shard_episodes * plan.arena.episode_steps
@@ -485,6 +522,7 @@ def _record_parallel(plan: RecordingPlan, done: dict, steps: int, workers: int, 
             for f in finished:
                 i = inflight.pop(f)
                 done[i] = f.result()
+                syncer.add(done[i])
                 recorded.append(i)
     except BrokenProcessPool:
         raise OpforError(
@@ -629,21 +667,27 @@ def record_dataset(
         shards_dir.mkdir(exist_ok=True)
         done = _scan_shards(shards_dir, E, notes.append)
         already = sum(d["steps"] for d in done.values())
-        with _Progress(progress, steps, already, f"recording {compiled.name}") as bar:
-            for note in notes:
-                bar.log(note)
-            first_batch = shards_needed(done, E * config.episode_steps, steps) - len(done)
-            if min(workers, first_batch) <= 1:  # a pool would cost more to start than it saves
-                recorded = _record_inline(plan, done, steps, bar)
-            else:
-                recorded = _record_parallel(plan, done, steps, workers, bar)
-            bar.finish(sum(d["steps"] for d in done.values()))
+        syncer = _Syncer(shards_dir)
+        try:
+            with _Progress(progress, steps, already, f"recording {compiled.name}") as bar:
+                for note in notes:
+                    bar.log(note)
+                first_batch = shards_needed(done, E * config.episode_steps, steps) - len(done)
+                if min(workers, first_batch) <= 1:  # a pool would cost more to start than it saves
+                    recorded = _record_inline(plan, done, steps, bar, syncer)
+                else:
+                    recorded = _record_parallel(plan, done, steps, workers, bar, syncer)
+                bar.finish(sum(d["steps"] for d in done.values()))
+        finally:
+            syncer.stop()
         recorded_steps = sum(done[i]["steps"] for i in recorded)
         need = shards_needed(done, E * config.episode_steps, steps)
         for i in [i for i in done if i >= need]:
             shutil.rmtree(shards_dir / shard_name(i))  # recorded for a larger --steps that was given up
             del done[i]
         _trim_last(shards_dir, done, need, steps)
+        for i in range(need):
+            sync_shard(shards_dir / done[i]["name"])
         wall = time.perf_counter() - started
         meta["timing"] = {
             "wall_s": round(wall, 3),

@@ -144,12 +144,16 @@ def write_shard(
     episodes: Sequence[Sequence[Any]],
     replace: bool = False,
     schema: Sequence[Column] = COLUMNS,
+    sync: bool = True,
 ) -> dict[str, Any]:
     """Write one shard atomically; returns its entry for ``meta.json`` (name, counts, sha256).
 
     ``episodes`` rows are ``[episode, start, stop, return, terminated]`` with rows local to the
     shard. With ``replace`` an existing shard of that index is swapped out (trimming the last one).
-    ``schema``: the columns to write (:func:`columns_of` the dataset's metadata).
+    ``schema``: the columns to write (:func:`columns_of` the dataset's metadata). ``sync=False``
+    leaves the fsyncs to the caller (:func:`sync_shard` before the dataset is marked complete):
+    the rename still comes after every file is written, so a killed process leaves a shard whole
+    or absent, and a shard torn by a power cut fails its checksums and is recorded again.
     """
     name = shard_name(index)
     final = shards_dir / name
@@ -165,7 +169,8 @@ def write_shard(
             w = _HashingWriter(raw)
             np.save(w, arr, allow_pickle=False)
             raw.flush()
-            os.fsync(raw.fileno())
+            if sync:
+                os.fsync(raw.fileno())
         files[fname] = {"sha256": w.h.hexdigest(), "bytes": w.size, "shape": list(arr.shape)}
     steps = len(columns["actions"])
     info = {
@@ -179,8 +184,10 @@ def write_shard(
     with open(tmp / SHARD_JSON, "wb") as f:
         f.write(blob)
         f.flush()
-        os.fsync(f.fileno())
-    _fsync_dir(tmp)
+        if sync:
+            os.fsync(f.fileno())
+    if sync:
+        _fsync_dir(tmp)
     entry = {
         "name": name,
         "first_episode": first_episode,
@@ -205,8 +212,21 @@ def write_shard(
                 or hashlib.sha256((final / SHARD_JSON).read_bytes()).hexdigest() != (entry["sha256"])
             ):
                 raise
-    _fsync_dir(shards_dir)
+    if sync:
+        _fsync_dir(shards_dir)
     return entry
+
+
+def sync_shard(shard_dir: Path) -> None:
+    """fsync every file of a shard written with ``sync=False``, the shard directory and its parent."""
+    for path in shard_dir.iterdir():
+        fd = os.open(path, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+    _fsync_dir(shard_dir)
+    _fsync_dir(shard_dir.parent)
 
 
 def _corrupt(path: Path, message: str, hint: str | None) -> OpforError:
