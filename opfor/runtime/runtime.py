@@ -1,0 +1,129 @@
+"""The batched runtime: one onnxruntime call a frame decides for every agent that asked.
+
+The exported graph (:mod:`opfor.export`) is the whole decision, so a frame is: write each deciding
+agent's observation into its ring and gather its window into the batch (one compiled loop), run
+the graph once on the batch, read the actions. The session runs on one thread by default
+(:mod:`opfor.threads`): a game's frame has other work for the other cores, and small batches gain
+nothing from more.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from opfor.errors import Diagnostic, Location, OpforError
+from opfor.runtime.ring import HistoryRing
+from opfor.threads import onnx_session
+
+
+class PolicyRuntime:
+    """An exported opfor policy (``opfor export RUN --onnx FILE``) acting for up to ``max_agents`` agents.
+
+    ``add()`` gives an agent id whose window starts empty; ``act(ids, observations)`` is one
+    decision for each listed agent, in one batch; ``reset(id)`` starts that agent's next episode
+    (zeros before its next observation, as in training); ``remove(id)`` frees the id. Agents not
+    listed in a frame keep their windows as they were. After ``act``, :attr:`probs` and
+    :attr:`values` hold the action distributions and value estimates of that batch, row for row.
+    """
+
+    def __init__(self, path: str | Path, max_agents: int = 256, threads: int | None = None):
+        path = Path(path)
+        if not path.is_file():
+            raise OpforError(
+                Diagnostic(Location(str(path)), "no such ONNX file"),
+                hint="write one with: opfor export RUN --onnx FILE",
+            )
+        if max_agents < 1:
+            raise ValueError(f"max_agents must be at least 1, got {max_agents}")
+        try:
+            self.session = onnx_session(str(path), threads)
+        except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
+            raise OpforError(Diagnostic(Location(str(path)), f"onnxruntime cannot load it: {exc}")) from None
+        meta = self.session.get_modelmeta().custom_metadata_map
+        if "opfor.frames" not in meta:
+            raise OpforError(
+                Diagnostic(Location(str(path)), "not an opfor policy (no opfor.* metadata)"),
+                hint="export the run with: opfor export RUN --onnx FILE",
+            )
+        self.path = path
+        self.frames = int(meta["opfor.frames"])
+        self.obs_dim = int(meta["opfor.obs_dim"])
+        self.action_names: tuple[str, ...] = tuple(json.loads(meta["opfor.actions"]))
+        self.policy_kind: str = json.loads(meta["opfor.policy"])["kind"]
+        self.ring = HistoryRing(max_agents, self.frames, self.obs_dim)
+        self._batch = np.zeros((max_agents, self.frames, self.obs_dim), np.float32)
+        self._active = np.zeros(max_agents, np.bool_)
+        self._free = list(range(max_agents - 1, -1, -1))
+        self.probs = np.zeros((0, len(self.action_names)), np.float32)
+        self.values = np.zeros(0, np.float32)
+
+    @property
+    def max_agents(self) -> int:
+        """How many agents can be active at once."""
+        return self.ring.capacity
+
+    @property
+    def agents(self) -> np.ndarray:
+        """The ids of the active agents."""
+        return np.flatnonzero(self._active)
+
+    def add(self) -> int:
+        """A new agent: its id, with an empty window."""
+        if not self._free:
+            raise ValueError(f"all {self.max_agents} agents are in use; remove one or raise max_agents")
+        agent = self._free.pop()
+        self._active[agent] = True
+        self.ring.reset(agent)
+        return agent
+
+    def remove(self, agent: int) -> None:
+        """Free an agent's id."""
+        self._check(agent)
+        self._active[agent] = False
+        self._free.append(agent)
+
+    def reset(self, agent: int) -> None:
+        """Start agent ``agent``'s next episode: its next observation is the first of its window."""
+        self._check(agent)
+        self.ring.reset(agent)
+
+    def act(
+        self,
+        agents: Sequence[int] | np.ndarray,
+        observations: np.ndarray,
+        rng: np.random.Generator | None = None,
+    ) -> np.ndarray:
+        """One decision for each of ``agents`` (distinct ids) from its observation ``(n, obs_dim)``.
+
+        Returns int64 action indices (into :attr:`action_names`): the most probable action of
+        each, or, with ``rng``, one sampled from its distribution.
+        """
+        ids = np.asarray(agents, dtype=np.int64).reshape(-1)
+        obs = np.ascontiguousarray(observations, dtype=np.float32)
+        n = len(ids)
+        if obs.shape != (n, self.obs_dim):
+            raise ValueError(f"observations must be ({n}, {self.obs_dim}) for {n} agents, got {obs.shape}")
+        if n == 0:
+            self.probs, self.values = self.probs[:0], self.values[:0]
+            return np.zeros(0, np.int64)
+        if ids.min() < 0 or ids.max() >= self.max_agents or not self._active[ids].all():
+            bad = [int(a) for a in ids if not (0 <= a < self.max_agents and self._active[a])]
+            raise ValueError(f"agents {bad[:5]} are not active; add() them first")
+        if n > 1 and len(np.unique(ids)) != n:
+            raise ValueError("an agent is listed twice in one act(); one decision per agent per call")
+        windows = self.ring.push(ids, obs, self._batch)
+        actions, self.probs, self.values = self.session.run(None, {"window": windows})
+        if rng is None:
+            return actions
+        # Inverse-CDF sampling of each row's distribution, all rows at once.
+        cdf = np.cumsum(self.probs, axis=1)
+        u = rng.random(n) * cdf[:, -1]
+        return np.minimum((cdf <= u[:, None]).sum(axis=1), len(self.action_names) - 1).astype(np.int64)
+
+    def _check(self, agent: int) -> None:
+        if not (0 <= agent < self.max_agents and self._active[agent]):
+            raise ValueError(f"agent {agent} is not active")

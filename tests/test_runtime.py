@@ -1,0 +1,187 @@
+"""The many-NPC runtime: ring windows are the stacked windows, batched actions are PolicyAgent's,
+onnxruntime's actions are torch's on 10,000 recorded states of every policy kind, and the
+documented game loop runs as written."""
+
+from __future__ import annotations
+
+import re
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from opfor.arena import ArenaConfig, KillBoxEnv, episode_seed
+from opfor.clone import CloneConfig, WindowSource, clone
+from opfor.data import load_dataset, record_dataset
+from opfor.errors import OpforError
+from opfor.export import export_onnx
+from opfor.policies import KINDS, History, PolicyAgent, PolicyConfig
+from opfor.runtime import HistoryRing, PolicyRuntime
+
+ROOT = Path(__file__).resolve().parents[1]
+FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
+TINY = {"hidden": 32, "head_hidden": 32, "embed": 32, "transformer_layers": 2, "heads": 2}
+FRAMES = {"mlp": 1, "mlp-fs": 6, "gpt2": 6}
+# One xdist worker builds the runs and their exports (the slow part) for every test here.
+pytestmark = pytest.mark.xdist_group("runtime")
+
+
+def small_arena() -> ArenaConfig:
+    base = ArenaConfig()
+    return replace(base, size=40.0, soldiers=replace(base.soldiers, count=20), episode_steps=200)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory):
+    """The reference machine in the small arena: 10,400 steps, 52 episodes (some end early)."""
+    path = tmp_path_factory.mktemp("data") / "fsm"
+    record_dataset(FSM, path, arena=small_arena(), steps=10_400, progress=False, test_fraction=0.25)
+    return load_dataset(path)
+
+
+@pytest.fixture(scope="module")
+def exported(dataset, tmp_path_factory):
+    """One briefly trained run per kind and its ONNX export."""
+    out = tmp_path_factory.mktemp("runs")
+    runs = {}
+    for kind in KINDS:
+        run = clone(
+            dataset,
+            out / kind,
+            PolicyConfig(kind=kind, frames=FRAMES[kind], **TINY),
+            CloneConfig(epochs=1, batch_size=256, eval_steps=500),
+            progress=False,
+        )
+        runs[kind] = (run, export_onnx(run, out / f"{kind}.onnx"))
+    return runs
+
+
+def test_ring_windows_equal_stacked_windows():
+    """Agents that start episodes at different frames and skip frames: the ring's windows are History's."""
+    frames, dim, agents = 5, 7, 6
+    ring = HistoryRing(agents, frames, dim)
+    stacked = [History(frames, dim) for _ in range(agents)]
+    started = [False] * agents
+    out = np.empty((agents, frames, dim), np.float32)
+    rng = np.random.default_rng(0)
+    for _ in range(60):
+        for a in range(agents):
+            if rng.random() < 0.1:  # a new episode
+                ring.reset(a)
+                started[a] = False
+        ids = np.flatnonzero(rng.random(agents) < 0.7)  # the agents that decide this frame
+        obs = rng.random((len(ids), dim), dtype=np.float32) + 0.1
+        got = ring.push(ids, obs, out)
+        for j, a in enumerate(ids):
+            want = stacked[a].push(obs[j]) if started[a] else stacked[a].reset(obs[j])
+            started[a] = True
+            np.testing.assert_array_equal(got[j], want)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, kind):
+    """Every episode of the dataset is one agent of the runtime, fed its recorded observations step
+    by step; at each of 10,000 states onnxruntime picks the action torch picks on the window
+    gathered from the recorded rows."""
+    run, path = exported[kind]
+    source = WindowSource(dataset, run.frames, 0.99)
+    refs = dataset.episodes
+    runtime = PolicyRuntime(path, max_agents=len(refs))
+    ids = np.array([runtime.add() for _ in refs])
+    got, want, rows = [], [], []
+    for t in range(max(r.length for r in refs)):
+        live = [k for k, r in enumerate(refs) if t < r.length]
+        step_rows = np.array([dataset.offsets[refs[k].shard] + refs[k].start + t for k in live])
+        got.append(runtime.act(ids[live], dataset.take("obs", step_rows)))
+        rows.append(step_rows)
+    rows = np.concatenate(rows)[:10_000]
+    got = np.concatenate(got)[:10_000]
+    assert len(rows) == 10_000
+    with torch.inference_mode():
+        for i in range(0, len(rows), 2000):
+            windows = torch.from_numpy(source.windows(rows[i : i + 2000]))
+            want.append(run.policy.logits_and_values(windows)[0].argmax(-1).numpy())
+    np.testing.assert_array_equal(got, np.concatenate(want))
+
+
+@pytest.mark.parametrize("kind", ["mlp-fs", "gpt2"])
+def test_batched_actions_equal_policy_agent_actions(exported, kind):
+    """Eight NPCs in their own arenas, episodes ending at different times, two of them sitting
+    out some frames: one batched call a frame gives each the action its own PolicyAgent gives."""
+    run, path = exported[kind]
+    arena = replace(small_arena(), episode_steps=40)
+    envs = [KillBoxEnv(config=arena) for _ in range(8)]
+    agents = [PolicyAgent(run) for _ in envs]
+    runtime = PolicyRuntime(path, max_agents=8)
+    ids = [runtime.add() for _ in envs]
+    obs = [env.reset(seed=episode_seed(1, k))[0] for k, env in enumerate(envs)]
+    episodes = [0] * len(envs)
+    decisions = 0
+    for frame in range(150):
+        deciding = [k for k in range(len(envs)) if k >= 2 or frame % (k + 2)]
+        actions = runtime.act([ids[k] for k in deciding], np.stack([obs[k] for k in deciding]))
+        for k, action in zip(deciding, actions, strict=True):
+            assert action == agents[k].act(obs[k]), (frame, k)
+            decisions += 1
+            obs[k], _, terminated, truncated, _ = envs[k].step(int(action))
+            if terminated or truncated:
+                episodes[k] += 1
+                obs[k], _ = envs[k].reset(seed=episode_seed(1, 100 * k + episodes[k]))
+                runtime.reset(ids[k])
+                agents[k].reset()
+    assert decisions > 1000 and sum(episodes) >= 16
+    assert runtime.probs.shape == (len(deciding), 7) and runtime.values.shape == (len(deciding),)
+
+
+def test_sampled_actions_follow_the_distribution(exported):
+    _, path = exported["mlp"]
+    runtime = PolicyRuntime(path, max_agents=1)
+    agent = runtime.add()
+    obs = KillBoxEnv(config=small_arena()).reset(seed=0)[0][None]
+    rng = np.random.default_rng(0)
+    draws = np.array([runtime.act([agent], obs, rng=rng)[0] for _ in range(4000)])
+    freq = np.bincount(draws, minlength=7) / len(draws)
+    np.testing.assert_allclose(freq, runtime.probs[0], atol=0.03)
+
+
+def test_runtime_refuses_bad_input(exported, tmp_path):
+    _, path = exported["mlp-fs"]
+    with pytest.raises(OpforError, match="no such ONNX file"):
+        PolicyRuntime(tmp_path / "missing.onnx")
+    (tmp_path / "junk.onnx").write_bytes(b"not a model")
+    with pytest.raises(OpforError, match="onnxruntime cannot load it"):
+        PolicyRuntime(tmp_path / "junk.onnx")
+    runtime = PolicyRuntime(path, max_agents=2)
+    a, b = runtime.add(), runtime.add()
+    with pytest.raises(ValueError, match="all 2 agents are in use"):
+        runtime.add()
+    obs = np.zeros((2, runtime.obs_dim), np.float32)
+    with pytest.raises(ValueError, match="listed twice"):
+        runtime.act([a, a], obs)
+    with pytest.raises(ValueError, match=r"must be \(1, "):
+        runtime.act([a], obs)
+    runtime.remove(b)
+    with pytest.raises(ValueError, match=r"agents \[1\] are not active"):
+        runtime.act([a, b], obs)
+    assert runtime.add() == b  # a freed id is handed out again, with an empty window
+
+
+def test_docs_game_loop_runs_as_written(exported, tmp_path, monkeypatch):
+    """The game-loop example of docs/runtime.md, run as written next to the file it loads."""
+    _, path = exported["mlp-fs"]
+    text = (ROOT / "docs" / "runtime.md").read_text()
+    code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
+    name = re.search(r'PolicyRuntime\("([^"]+)"', code).group(1)
+    (tmp_path / name).write_bytes(Path(path).read_bytes())
+    monkeypatch.chdir(tmp_path)
+    exec(compile(code, "docs/runtime.md", "exec"), {"__name__": "__main__"})
