@@ -12,9 +12,11 @@ from rich.table import Table
 
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
 from opfor.behavior import Behavior, load_behavior
-from opfor.errors import Diagnostic, OpforError
+from opfor.behavior.base import RULES_KIND
+from opfor.behavior.tree import check_library, is_library
+from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
 from opfor.evaluate import BehaviorAgent, EpisodeResult, rollout, summarize
-from opfor.yamlio import YMap, load_yaml_text, read_text
+from opfor.yamlio import load_yaml_file, read_text
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -56,9 +58,34 @@ def load_checked_behavior(path: str | Path) -> Behavior:
     return behavior
 
 
-def _file_kind(path: str) -> str:
-    node = load_yaml_text(read_text(path, "file"), path)
-    return node.get("kind", "state_machine") if isinstance(node, YMap) else "state_machine"
+def validate_file(path: str) -> str:
+    """Check everything one file holds (an arena, a behavior and its rules, a tree library, a rules
+    file); print its warnings; return what it is. OpforError with every problem found."""
+    from opfor.retention.rules import check_rules_file, load_rules
+
+    node = load_yaml_file(path, "YAML file")
+    kind = node.get("kind", "state_machine")
+    if kind == "arena":
+        load_arena(path)
+        return "arena"
+    if kind == RULES_KIND:
+        rules = check_rules_file(path, VOCABULARY)
+        return f"rules file, {_count(len(rules), 'rule')}"
+    if kind == "behavior_tree" and is_library(node):
+        diags = Diagnostics()
+        subtrees = check_library(node, path, read_text(path), VOCABULARY, diags)
+        diags.raise_if_errors()
+        for w in diags.warnings:
+            print(w, file=sys.stderr)
+        return f"behavior tree library, {_count(subtrees, 'subtree')}: used through include:"
+    b = load_checked_behavior(path)
+    rules = load_rules(b)
+    what = f"{b.kind.replace('_', ' ')} '{b.name}', {_count(len(b.labels), 'label')}"
+    return f"{what}, {_count(len(rules), 'retention rule')}" if rules else what
+
+
+def _count(n: int, noun: str) -> str:
+    return f"{n} {noun}{'' if n == 1 else 's'}"
 
 
 def cmd_validate(args: argparse.Namespace) -> int:
@@ -66,12 +93,7 @@ def cmd_validate(args: argparse.Namespace) -> int:
     failed = 0
     for path in args.paths:
         try:
-            if _file_kind(path) == "arena":
-                load_arena(path)
-                print(f"{path}: ok (arena)")
-            else:
-                b = load_checked_behavior(path)
-                print(f"{path}: ok ({b.kind.replace('_', ' ')} '{b.name}', {len(b.labels)} labels)")
+            print(f"{path}: ok ({validate_file(path)})")
         except OpforError as exc:
             failed += 1
             for d in exc.diagnostics:
@@ -84,13 +106,38 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 def check_episodes(n: int) -> None:
     """Refuse a non-positive episode count with a clear message."""
-    if n < 1:
-        raise OpforError(f"--episodes must be at least 1, got {n}")
+    check_at_least(n, "--episodes", 1)
+
+
+# Seeds reach numpy's legacy seeding (SB3), torch and gymnasium: the range every one of them takes.
+MAX_SEED = 2**32 - 1
+
+
+def check_seed(seed: int | None, option: str = "--seed") -> None:
+    """Refuse a seed outside 0 .. 2**32-1 before any work (None: the command's default)."""
+    if seed is not None and not 0 <= seed <= MAX_SEED:
+        raise OpforError(f"{option} must be a whole number from 0 to {MAX_SEED}, got {seed}")
+
+
+def check_at_least(value: int | float | None, option: str, minimum: int | float) -> None:
+    """Refuse an option below its minimum (None: left out)."""
+    if value is not None and not value >= minimum:
+        raise OpforError(f"{option} must be at least {minimum}, got {value}")
+
+
+def check_out_dir(path: str | Path, option: str = "--out") -> None:
+    """Refuse an output directory that is an existing file, before any work."""
+    p = Path(path)
+    if p.exists() and not p.is_dir():
+        raise OpforError(
+            Diagnostic(Location(str(p)), f"{option} must be a directory, and this is an existing file")
+        )
 
 
 def cmd_run(args: argparse.Namespace) -> int:
     """Roll a behavior out and print per-episode stats and their summary."""
     check_episodes(args.episodes)
+    check_seed(args.seed)
     behavior = load_checked_behavior(args.behavior)
     results = rollout(BehaviorAgent(behavior), arena_from_args(args), args.episodes, args.seed)
     print_results(results, f"{behavior.name} ({args.behavior})", as_json=args.json)

@@ -9,9 +9,16 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
-from opfor.cli_authoring import add_arena_option, load_checked_behavior
+from opfor.cli_authoring import (
+    add_arena_option,
+    check_at_least,
+    check_out_dir,
+    check_seed,
+    load_checked_behavior,
+)
 from opfor.cli_inspect import add_rerun_options, check_rerun_options, log_recording
 from opfor.data import dataset_info, export_minari, load_dataset, record_dataset, split_dataset
+from opfor.errors import OpforError
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -66,6 +73,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     """Record a dataset and print what was written."""
     check_rerun_options(args)
+    check_seed(args.seed)
+    check_out_dir(args.out)
+    for option, value in (("--steps", args.steps), ("--episode-steps", args.episode_steps)):
+        check_at_least(value, option, 1)
+    check_at_least(args.workers, "--workers", 1)
+    check_at_least(args.shard_episodes, "--shard-episodes", 1)
+    if not 0 <= args.test_fraction < 1:
+        raise OpforError(f"--test-fraction must be at least 0 and below 1, got {args.test_fraction}")
     load_checked_behavior(args.behavior)  # prints the behavior's warnings before the bar starts
     out = record_dataset(
         args.behavior,
@@ -184,6 +199,9 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_split(args: argparse.Namespace) -> int:
     """Store a new whole-episode split and print its sizes."""
+    check_seed(args.seed)
+    if not 0 <= args.test_fraction < 1:
+        raise OpforError(f"--test-fraction must be at least 0 and below 1, got {args.test_fraction}")
     split = split_dataset(args.dir, args.test_fraction, args.seed)
     ds = load_dataset(args.dir, verify=False)
     print(

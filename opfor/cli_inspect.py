@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from opfor.cli_authoring import add_arena_option, print_results
+from opfor.cli_authoring import add_arena_option, check_at_least, check_episodes, check_seed, print_results
 from opfor.errors import Diagnostic, OpforError
 
 
@@ -44,6 +44,11 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     """Log the sources, print each one's episode table, and say where the recording went."""
     from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
 
+    check_seed(args.seed)
+    check_episodes(args.episodes)
+    check_at_least(args.episode, "--episode", 0)
+    if args.out is not None and Path(args.out).suffix != ".rrd":
+        raise OpforError(f"--out {args.out}: a rerun recording is written as an .rrd file")
     warnings: list[Diagnostic] = []
     try:
         done = inspect_sources(

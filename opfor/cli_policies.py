@@ -15,12 +15,16 @@ from pathlib import Path
 from opfor.cli_authoring import (
     add_arena_option,
     arena_from_args,
+    check_at_least,
     check_episodes,
+    check_out_dir,
+    check_seed,
     load_checked_behavior,
     print_results,
 )
-from opfor.errors import OpforError
+from opfor.errors import Diagnostic, Location, OpforError
 from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, rollout
+from opfor.typedconfig import out_of_bounds
 
 # PolicyConfig fields that are not size options of the command line (named otherwise there).
 _POLICY_SPECIAL = ("kind", "frames")
@@ -96,8 +100,13 @@ def cmd_clone(args: argparse.Namespace) -> int:
     from opfor.clone import CloneConfig, clone
     from opfor.policies import PolicyConfig
 
+    check_out_dir(args.out)
+    check_at_least(args.frames, "--frames", 0)
     policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
     config = _fields(args, CloneConfig)
+    check_seed(config.seed)
+    for name, problem in out_of_bounds(config) + out_of_bounds(policy):
+        raise OpforError(f"--{name.replace('_', '-')} {problem}")
     arena = arena_from_args(args) if args.arena else None
     run = clone(
         args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress
@@ -161,6 +170,7 @@ def eval_source(
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Score a run or a behavior and print the per-episode table and the Table-2 summary."""
+    check_seed(args.seed)
     results, title = eval_source(args.source, args.episodes, args.seed, args.arena, not args.stochastic)
     print_results(results, title, as_json=args.json)
     return 0
@@ -171,8 +181,13 @@ def cmd_export(args: argparse.Namespace) -> int:
     from opfor.export import check_export, export_onnx
     from opfor.policies import load_run
 
-    if args.check_steps < 0:
-        raise OpforError(f"--check-steps must be at least 0, got {args.check_steps}")
+    check_at_least(args.check_steps, "--check-steps", 0)
+    if Path(args.onnx).suffix != ".onnx":
+        raise OpforError(
+            Diagnostic(Location(args.onnx), "--onnx writes an ONNX model: give a file name ending in .onnx")
+        )
+    if Path(args.onnx).is_dir():
+        raise OpforError(Diagnostic(Location(args.onnx), "--onnx names a directory; give a .onnx file"))
     run = load_run(args.run)
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape

@@ -13,8 +13,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from opfor.cli_authoring import check_episodes, load_checked_behavior
-from opfor.retention.rules import format_rate, parse_retain
+from opfor.cli_authoring import check_episodes, check_out_dir, check_seed, load_checked_behavior
+from opfor.retention.rules import apply_thresholds, format_rate, load_rules, parse_retain
 
 EXIT_RULE_FAILED = 3
 
@@ -34,6 +34,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("policy", metavar="POLICY", help="a policy run directory or a behavior file")
     p.add_argument(
         "--behavior", required=True, metavar="FILE", help="the authored behavior (its retention: rules)"
+    )
+    p.add_argument(
+        "--rules",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a rules file (kind: retention) checked too, beside the behavior's own rules (repeatable)",
     )
     p.add_argument(
         "--against", metavar="OTHER", help="a second run dir or behavior file, side by side in the report"
@@ -68,8 +75,11 @@ def cmd_retention(args: argparse.Namespace) -> int:
     from opfor.retention.report import build_report, write_report
 
     check_episodes(args.episodes)
+    check_seed(args.seed)
+    check_out_dir(args.out)
     thresholds = dict(parse_retain(text) for text in args.retain)
     behavior = load_checked_behavior(args.behavior)
+    rules = apply_thresholds(load_rules(behavior, args.rules), thresholds)
     if any(path and Path(path).is_dir() for path in (args.policy, args.against)):
         _one_inference_thread()
     from opfor.retention.check import load_source
@@ -84,7 +94,7 @@ def cmd_retention(args: argparse.Namespace) -> int:
         arena=args.arena,
         episodes=args.episodes,
         seed=args.seed,
-        thresholds=thresholds,
+        rules=rules,
     )
     paths = write_report(report, args.out)
     for w in report.warnings:

@@ -8,6 +8,7 @@ keys (with "did you mean"), wrong types and values outside a field's ``metadata`
 from __future__ import annotations
 
 import dataclasses
+import math
 import types
 import typing
 from typing import Any, TypeVar
@@ -52,6 +53,9 @@ def _convert(value: Any, tp: Any, loc: Location, name: str, diags: Diagnostics) 
         items = [_convert(v, item_tp, value.item_loc(i), f"{name}[{i}]", diags) for i, v in enumerate(value)]
         return tuple(items) if origin is tuple else items
     if tp is float and isinstance(value, int | float) and not isinstance(value, bool):
+        if not math.isfinite(value):
+            diags.error(loc, f"'{name}' must be a finite number, got {value}")
+            return None
         return float(value)
     if tp is Any or (
         isinstance(tp, type) and isinstance(value, tp) and not (tp is int and isinstance(value, bool))
@@ -88,6 +92,24 @@ def parse_dataclass(cls: type[T], node: YMap, diags: Diagnostics, prefix: str = 
                 continue
         values[key] = value
     return cls(**values)
+
+
+def out_of_bounds(obj: Any) -> list[tuple[str, str]]:
+    """``(field, problem)`` for each number of a dataclass instance outside its field's bounds or
+    not finite: the check :func:`parse_dataclass` makes, for values that came another way (options)."""
+    problems = []
+    for f in dataclasses.fields(obj):
+        value = getattr(obj, f.name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        lo, hi = f.metadata.get("min"), f.metadata.get("max")
+        if not math.isfinite(value):
+            problems.append((f.name, f"must be a finite number, got {value}"))
+        elif lo is not None and value < lo:
+            problems.append((f.name, f"must be at least {lo}, got {value}"))
+        elif hi is not None and value > hi:
+            problems.append((f.name, f"must be at most {hi}, got {value}"))
+    return problems
 
 
 def to_plain(obj: Any) -> Any:

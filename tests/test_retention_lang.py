@@ -274,7 +274,7 @@ def test_rule_schema_errors_name_file_line_and_column(tmp_path, fsm):
         (6, 3, "rule 'b' has no 'threshold'"),
         (10, 16, "'threshold' must be a fraction between 0 and 1"),
         (13, 5, "rule 'd' has both 'per_episode' and 'expect'"),
-        (18, 19, "'min_triggers' must be a whole number >= 0"),
+        (18, 19, "'min_triggers' must be a whole number from 0 to"),
         (16, 29, "'relaod' is not an action (did you mean 'reload'?)"),
         (19, 3, "rule name 'bad name' may hold only"),
         (22, 6, "rule 'f' must be a mapping"),

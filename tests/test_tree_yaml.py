@@ -274,7 +274,7 @@ def test_unused_subtree_is_a_warning(tmp_path):
 
 def test_shipped_tree_validates_shows_and_runs(capsys):
     assert main(["validate", BT]) == 0
-    assert "ok (behavior tree 'killbox', 8 labels)" in capsys.readouterr().out
+    assert "ok (behavior tree 'killbox', 8 labels, 3 retention rules)" in capsys.readouterr().out
     assert main(["show", BT]) == 0
     mermaid = capsys.readouterr().out
     assert mermaid.startswith("flowchart TD") and "root/engage/fire" in mermaid and "n0 --> n1" in mermaid
@@ -386,8 +386,9 @@ def test_include_cycle_missing_include_and_not_a_tree(tmp_path):
         f"{tmp_path / 'b.yaml'}:3:5: error: include cycle: a.yaml -> b.yaml -> a.yaml",
         f"{main_file}:4:19: error: cannot include 'nowhere.yaml': included file not found; check the path "
         f"({tmp_path / 'nowhere.yaml'})",
-        f"{main_file}:4:33: error: 'fsm.yaml' is not a behavior tree file (kind: state_machine); only files "
-        "with 'kind: behavior_tree' can be included",
+        f"{main_file}:4:33: error: 'fsm.yaml' is not a behavior tree file or a rules file (kind: "
+        "state_machine); a tree includes files with 'kind: behavior_tree' (subtrees, blackboard) or "
+        "'kind: retention' (rules)",
     ]
 
 
@@ -532,7 +533,12 @@ def test_blackboard_and_path_mistakes(tmp_path):
     )
     assert errors == [
         (5, 3, "blackboard name 'ammo' is taken: it is a percept"),
-        (6, 10, "the initial value of blackboard name 'turns' must be a number or true/false, got 'many'"),
+        (
+            6,
+            10,
+            "the initial value of blackboard name 'turns' must be true/false or a number between "
+            "-1e+15 and 1e+15, got 'many'",
+        ),
         (11, 13, "unknown blackboard name 'turnz': declare it under 'blackboard:' with its initial value"),
         (
             13,

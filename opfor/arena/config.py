@@ -14,31 +14,35 @@ from opfor.yamlio import load_yaml_file
 class SoldierConfig:
     """The stationary soldiers: how many, which side, how they are placed."""
 
-    count: int = field(100, "soldiers in the arena", min=0)
+    count: int = field(100, "soldiers in the arena", min=0, max=5000)
     enemy_fraction: float = field(0.5, "fraction of soldiers that are enemies", min=0.0, max=1.0)
-    radius: float = field(0.75, "body radius in m (what rays and shots hit)", min=0.05)
-    min_spacing: float = field(3.0, "minimum centre-to-centre distance between soldiers in m", min=0.0)
-    spawn_clearance: float = field(8.0, "no soldier within this distance of the agent's spawn, m", min=0.0)
-    wall_margin: float = field(2.0, "no soldier closer than this to a wall, m", min=0.0)
+    radius: float = field(0.75, "body radius in m (what rays and shots hit)", min=0.05, max=10.0)
+    min_spacing: float = field(
+        3.0, "minimum centre-to-centre distance between soldiers in m", min=0.0, max=1000.0
+    )
+    spawn_clearance: float = field(
+        8.0, "no soldier within this distance of the agent's spawn, m", min=0.0, max=5000.0
+    )
+    wall_margin: float = field(2.0, "no soldier closer than this to a wall, m", min=0.0, max=5000.0)
 
 
 @dataclass(frozen=True)
 class AgentConfig:
     """The controlled soldier: body and motion."""
 
-    radius: float = field(0.5, "body radius in m", min=0.05)
-    forward_speed: float = field(3.0, "speed while the action is forward, m/s", min=0.0)
-    backward_speed: float = field(1.5, "speed while the action is backward, m/s", min=0.0)
-    turn_rate: float = field(30.0, "turning speed while turning, degrees/s", min=0.0)
+    radius: float = field(0.5, "body radius in m", min=0.05, max=10.0)
+    forward_speed: float = field(3.0, "speed while the action is forward, m/s", min=0.0, max=100.0)
+    backward_speed: float = field(1.5, "speed while the action is backward, m/s", min=0.0, max=100.0)
+    turn_rate: float = field(30.0, "turning speed while turning, degrees/s", min=0.0, max=3600.0)
 
 
 @dataclass(frozen=True)
 class WeaponConfig:
     """The agent's rifle: hitscan along the heading."""
 
-    magazine: int = field(10, "rounds per magazine", min=1)
+    magazine: int = field(10, "rounds per magazine", min=1, max=1000)
     range: float = field(
-        150.0, "hitscan range in m (the first soldier on the line within it is hit)", min=0.1
+        150.0, "hitscan range in m (the first soldier on the line within it is hit)", min=0.1, max=20000.0
     )
 
 
@@ -46,14 +50,14 @@ class WeaponConfig:
 class SensorConfig:
     """The ray-cast sensor that makes the observation."""
 
-    rays: int = field(41, "number of rays, odd so that one ray lies on the heading", min=1)
+    rays: int = field(41, "number of rays, odd so that one ray lies on the heading", min=1, max=1001)
     fov: float = field(120.0, "field of view in degrees, spread evenly over the rays", min=0.0, max=360.0)
-    range: float = field(30.0, "ray length in m; distances are divided by it", min=0.1)
+    range: float = field(30.0, "ray length in m; distances are divided by it", min=0.1, max=20000.0)
     block_distance: float = field(
-        3.0, "blocked_ahead: a central ray hits something closer than this, m", min=0.0
+        3.0, "blocked_ahead: a central ray hits something closer than this, m", min=0.0, max=20000.0
     )
     block_angle: float = field(
-        6.0, "blocked_ahead looks at the rays within this many degrees of the heading", min=0.0
+        6.0, "blocked_ahead looks at the rays within this many degrees of the heading", min=0.0, max=180.0
     )
 
     @property
@@ -68,14 +72,16 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """The paper's Table 1."""
+    """The paper's Table 1 (each reward within +-1e6, so that returns stay exact floats)."""
 
-    enemy_kill: float = field(1.0, "shooting an enemy")
-    friendly_kill: float = field(-4.0, "shooting an ally")
-    miss: float = field(-2.0, "firing and hitting nothing (dry fire included)")
-    reload_with_shots: float = field(1.0, "reloading with shots fired since the last reload")
-    reload_without_shots: float = field(-2.0, "reloading with no shots fired")
-    wall_hit: float = field(-10.0, "walking into a boundary wall, once per contact")
+    enemy_kill: float = field(1.0, "shooting an enemy", min=-1e6, max=1e6)
+    friendly_kill: float = field(-4.0, "shooting an ally", min=-1e6, max=1e6)
+    miss: float = field(-2.0, "firing and hitting nothing (dry fire included, min=-1e6, max=1e6)")
+    reload_with_shots: float = field(
+        1.0, "reloading with shots fired since the last reload", min=-1e6, max=1e6
+    )
+    reload_without_shots: float = field(-2.0, "reloading with no shots fired", min=-1e6, max=1e6)
+    wall_hit: float = field(-10.0, "walking into a boundary wall, once per contact", min=-1e6, max=1e6)
 
 
 @dataclass(frozen=True)
@@ -83,15 +89,17 @@ class ArenaConfig:
     """A whole arena: geometry, soldiers, agent, weapon, sensor, rewards, timing."""
 
     name: str = field("killbox", "a name for reports")
-    size: float = field(100.0, "side of the square arena in m", min=5.0)
+    size: float = field(100.0, "side of the square arena in m", min=5.0, max=10000.0)
     soldiers: SoldierConfig = field(SoldierConfig(), "the stationary soldiers")
     agent: AgentConfig = field(AgentConfig(), "the controlled soldier")
     weapon: WeaponConfig = field(WeaponConfig(), "the rifle")
     sensor: SensorConfig = field(SensorConfig(), "the ray-cast sensor")
     rewards: RewardConfig = field(RewardConfig(), "reward per event")
-    dt: float = field(0.05, "physics substep in s", min=1e-4)
-    process_interval: int = field(2, "physics substeps per decision (the paper's process interval)", min=1)
-    episode_steps: int = field(1000, "decisions per episode before truncation", min=1)
+    dt: float = field(0.05, "physics substep in s", min=1e-4, max=1.0)
+    process_interval: int = field(
+        2, "physics substeps per decision (the paper's process interval)", min=1, max=100
+    )
+    episode_steps: int = field(1000, "decisions per episode before truncation", min=1, max=1_000_000)
 
     @property
     def decision_seconds(self) -> float:

@@ -13,7 +13,7 @@ from opfor.behavior.base import Behavior, ConditionScope, Vocabulary
 from opfor.behavior.fsm import StateMachine, build_state_machine
 from opfor.behavior.tree import BehaviorTree, build_behavior_tree
 from opfor.errors import Diagnostic, Diagnostics, OpforError, did_you_mean
-from opfor.yamlio import YMap, load_yaml_text, read_text
+from opfor.yamlio import YMap, check_mapping, load_yaml_text, read_text
 
 Builder = Callable[[YMap, str, str, Vocabulary, Diagnostics], Behavior | None]
 
@@ -33,10 +33,8 @@ def load_behavior(
     """
     path = str(path)
     text = read_text(path, "behavior file")
-    node = load_yaml_text(text, path)
+    node = check_mapping(load_yaml_text(text, path), path, "behavior file")
     diags = Diagnostics()
-    if not isinstance(node, YMap):
-        raise OpforError(Diagnostic(None, f"{path}: a behavior file must be a YAML mapping"))
     kind = node.get("kind", "state_machine")
     builder = BUILDERS.get(kind) if isinstance(kind, str) else None
     if builder is None:

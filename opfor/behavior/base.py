@@ -7,9 +7,15 @@ from abc import ABC, abstractmethod
 from collections.abc import Sequence
 from dataclasses import dataclass
 from operator import itemgetter
+from pathlib import Path
 
 from opfor.behavior.expr import Call, Getter
-from opfor.errors import did_you_mean
+from opfor.errors import Diagnostics, Location, OpforError, did_you_mean
+from opfor.yamlio import YMap, YSeq, check_mapping, load_yaml_text, read_text
+
+# The kind of a file that holds only retention rules: behaviors include it, `opfor retention
+# --rules` and `opfor refine --rules` take it; opfor.retention.rules reads its rules.
+RULES_KIND = "retention"
 
 
 @dataclass(frozen=True)
@@ -77,6 +83,8 @@ class Behavior(ABC):
     text: str
     vocabulary: Vocabulary
     labels: tuple[str, ...]
+    # The rules files (kind: retention) the behavior includes, as (path, text) read at load time.
+    rule_files: tuple[tuple[str, str], ...] = ()
 
     @abstractmethod
     def reset(self) -> None:
@@ -104,3 +112,40 @@ class Behavior(ABC):
     def sha256(self) -> str:
         """Hash of the source text, for dataset and run metadata."""
         return hashlib.sha256(self.text.encode()).hexdigest()
+
+
+def include_list(node: YMap, diags: Diagnostics) -> list[tuple[str, Location]]:
+    """The entries of a file's ``include:`` list with their locations (bad entries reported)."""
+    items = node.get("include")
+    if items is None:
+        return []
+    if not isinstance(items, YSeq):
+        diags.error(
+            node.value_loc("include"), "'include' must be a list of files, e.g. include: [common.yaml]"
+        )
+        return []
+    out = []
+    for i, item in enumerate(items):
+        if not isinstance(item, str) or not item:
+            diags.error(items.item_loc(i), f"an include must be a file path, got {item!r}")
+        else:
+            out.append((item, items.item_loc(i)))
+    return out
+
+
+def read_include(
+    item: str, loc: Location, including: str, diags: Diagnostics
+) -> tuple[str, str, YMap] | None:
+    """Read a file named by ``include:`` (relative to the including file): its path as shown,
+    text and top-level mapping; None after reporting why it cannot be read."""
+    shown = str(Path(including).parent / item)
+    try:
+        text = read_text(shown, "included file")
+    except OpforError as exc:
+        diags.error(loc, f"cannot include '{item}': {exc.diagnostics[0].message} ({shown})")
+        return None
+    try:
+        return shown, text, check_mapping(load_yaml_text(text, shown), shown, "included file")
+    except OpforError as exc:
+        diags.extend(exc.diagnostics)
+        return None

@@ -17,12 +17,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from opfor.behavior.base import Behavior, ConditionScope, Vocabulary
+from opfor.behavior.base import RULES_KIND, Behavior, ConditionScope, Vocabulary, include_list, read_include
 from opfor.behavior.expr import Getter, compile_expr
 from opfor.errors import Diagnostics, Location, OpforError, did_you_mean
 from opfor.yamlio import YMap, YSeq
 
-TOP_KEYS = ("kind", "name", "description", "initial", "from_any", "states", "retention")
+TOP_KEYS = ("kind", "name", "description", "initial", "from_any", "states", "retention", "include")
 STATE_KEYS = ("action", "on_enter", "transitions", "description")
 TRANSITION_KEYS = ("to", "when", "description")
 FSM_EXTRAS = ("time_in_state",)
@@ -65,8 +65,10 @@ class StateMachine(Behavior):
         from_any: tuple[Transition, ...],
         description: str = "",
         retention: object = None,
+        rule_files: tuple[tuple[str, str], ...] = (),
     ):
         self.name, self.source, self.text, self.vocabulary = name, source, text, vocabulary
+        self.rule_files = rule_files
         self.states = states
         self.initial = initial
         self.from_any = from_any
@@ -257,6 +259,20 @@ def build_state_machine(
     from_any = _parse_transitions(
         node.get("from_any"), node.value_loc("from_any"), "from_any", names, scope, diags
     )
+    rule_files = []
+    for item, loc in include_list(node, diags):
+        included = read_include(item, loc, path, diags)
+        if included is None:
+            continue
+        shown, included_text, top = included
+        if top.get("kind") != RULES_KIND:
+            diags.error(
+                loc,
+                f"'{item}' is not a rules file (kind: {top.get('kind')}): a state machine includes only "
+                f"files of retention rules, 'kind: {RULES_KIND}'",
+            )
+            continue
+        rule_files.append((shown, included_text))
     initial = 0
     if "initial" not in node:
         diags.error(
@@ -294,4 +310,5 @@ def build_state_machine(
         from_any,
         str(node.get("description", "")),
         node.get("retention"),
+        tuple(rule_files),
     )

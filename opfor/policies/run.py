@@ -14,6 +14,7 @@ A run dir holds:
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -109,8 +110,19 @@ def _read_json(path: Path, what: str) -> dict[str, Any]:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON through a temporary file and a rename, so a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    # JSON has no NaN or infinity: a measure that could not be taken is null, never invalid JSON.
+    tmp.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
 
 
 def versions() -> dict[str, str]:

@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from opfor.behavior.expr import Binary, Call, ExprError, Name, Node, Num, Unary, parse_expr
+from opfor.behavior.expr import Binary, Call, ExprError, Name, Node, Num, Text, Unary, parse_expr, shown
 from opfor.errors import Diagnostic, Location, OpforError, did_you_mean
 
 CONDITION, NUMBER, ACTION, STATE, SYMBOL = "condition", "number", "action", "state", "name"
@@ -99,7 +99,7 @@ class Compiler:
         """Compile one node to a typed Value."""
         if isinstance(node, Num):
             return _const(node.value, CONDITION if isinstance(node.value, bool) else NUMBER)
-        if isinstance(node, Name):
+        if isinstance(node, Name | Text):
             return self.name(node)
         if isinstance(node, Call):
             value = self.scope.function(node, self)
@@ -133,35 +133,55 @@ class Compiler:
         fn = _ARITH[node.op]
         return Value(lambda t: fn(left.fn(t), right.fn(t)), NUMBER)
 
-    def name(self, node: Name, prefer: str | None = None) -> Value:
-        """A variable, or an action/state name (resolved against ``prefer`` when it is an enum)."""
-        if prefer in ENUMS and node.name in self.scope.members(prefer):
+    def name(self, node: Name | Text, prefer: str | None = None) -> Value:
+        """A variable, or an action/state name (resolved against ``prefer`` when it is an enum).
+
+        A quoted name is never a variable: it spells a state or action that is not one word
+        (``'root/engage/fire'``, ``'(default)'``, a state called ``'back off'``).
+        """
+        if prefer in ENUMS and self.scope.is_member(node.name, prefer):
             return Value(lambda _t: None, SYMBOL, node.name, node.pos)
-        value = self.scope.variable(node.name)
+        quoted = isinstance(node, Text)
+        value = None if quoted else self.scope.variable(node.name)
         if value is not None:
             return value
         if node.name in self.scope.members(ACTION) or node.name in self.scope.members(STATE):
             return Value(lambda _t: None, SYMBOL, node.name, node.pos)
         if prefer in ENUMS:  # compared with an action or a state: suggest among those
             self.member_index(node.name, prefer, node.pos)
-        known = [*self.scope.names(), *self.scope.members(ACTION), *self.scope.members(STATE)]
+        members = [*self.scope.members(ACTION), *self.scope.members(STATE)]
+        if quoted:
+            if self.scope.open_labels:  # a rules file on its own: the state is checked where it is used
+                return Value(lambda _t: None, SYMBOL, node.name, node.pos)
+            raise ExprError(
+                node.pos,
+                f"'{node.name}' is not a state or an action{did_you_mean(node.name, members)}; "
+                f"states are: {', '.join(self.scope.members(STATE))}",
+            )
+        known = [*self.scope.names(), *members]
         raise ExprError(node.pos, f"unknown name '{node.name}'{did_you_mean(node.name, known)}")
 
     def equality(self, node: Binary) -> Value:
         """``==`` / ``!=``: numbers with numbers, actions with actions, states with states."""
 
         def side(n: Node, other: str | None = None) -> Value:
-            return self.name(n, other) if isinstance(n, Name) else self.compile(n)
+            return self.name(n, other) if isinstance(n, Name | Text) else self.compile(n)
+
+        def variable(n: Node) -> bool:
+            return isinstance(n, Name) and self.scope.variable(n.name) is not None
 
         # A bare name is read as a member of the other side's type, so ``label == kill`` means
         # the state when a state is called kill: compile the side that decides the type first.
-        if isinstance(node.left, Name) and not isinstance(node.right, Name):
+        names = Name | Text
+        if isinstance(node.left, names) and (
+            not isinstance(node.right, names) or (variable(node.right) and not variable(node.left))
+        ):
             right = side(node.right)
             left = side(node.left, right.type)
         else:
             left = side(node.left)
             right = side(node.right, left.type)
-            if isinstance(node.left, Name) and right.type in ENUMS:
+            if isinstance(node.left, names) and right.type in ENUMS:
                 left = side(node.left, right.type)
         fn = _COMPARE[node.op]
         if left.type == SYMBOL and right.type == SYMBOL:
@@ -187,6 +207,8 @@ class Compiler:
         members = self.scope.members(type_)
         if name in members:
             return members.index(name)
+        if type_ == STATE and self.scope.open_labels:
+            return -1  # checked against the labels of the behavior the rules are used with
         noun = "an action" if type_ == ACTION else "a state"
         what = self.scope.what_is(name)
         instead = f" but {what}" if what else ""
@@ -253,12 +275,18 @@ class Compiler:
 class RuleScope(ABC):
     """What names, action/state names and functions mean in one kind of rule expression."""
 
-    def __init__(self, actions: Sequence[str], labels: Sequence[str]):
-        self._members = {ACTION: tuple(actions), STATE: tuple(labels)}
+    def __init__(self, actions: Sequence[str], labels: Sequence[str] | None):
+        # labels None: a rules file checked on its own, whose states are known only where it is used.
+        self.open_labels = labels is None
+        self._members = {ACTION: tuple(actions), STATE: tuple(labels or ())}
 
     def members(self, type_: str) -> tuple[str, ...]:
         """The names of the values of an enum type (actions or states)."""
         return self._members.get(type_, ())
+
+    def is_member(self, name: str, type_: str) -> bool:
+        """Whether ``name`` can be a value of an enum type (any name is a state when labels are open)."""
+        return name in self.members(type_) or (type_ == STATE and self.open_labels)
 
     def what_is(self, name: str) -> str:
         """How to describe a bare name in a message ("an action", "a state", or both)."""
@@ -310,7 +338,7 @@ class StepScope(RuleScope):
     ``columns`` maps each variable name to its type; the Trace answers ``trace.column(name)``.
     """
 
-    def __init__(self, columns: dict[str, str], actions: Sequence[str], labels: Sequence[str]):
+    def __init__(self, columns: dict[str, str], actions: Sequence[str], labels: Sequence[str] | None):
         super().__init__(actions, labels)
         self.columns = columns
 
@@ -413,8 +441,11 @@ class StepScope(RuleScope):
 
     def _fn_in_state(self, call: Call, compiler: Compiler) -> Value:
         self._arity(call, 1, 1)
-        path = compiler.arg_text(call)
+        arg = call.args[0]
+        path = arg.name if isinstance(arg, Text) else compiler.arg_text(call)
         labels = self.members(STATE)
+        if self.open_labels:
+            return Value(lambda t: np.zeros(len(t), dtype=bool), CONDITION)
         if not labels:
             raise ExprError(call.pos, "in_state() needs a behavior with states (this source has none)")
         hits = [i for i, lab in enumerate(labels) if lab == path or lab.startswith(path + "/")]
@@ -443,7 +474,7 @@ class EpisodeScope(RuleScope):
     """Per-episode names: the episode's totals, and aggregates of step expressions."""
 
     def __init__(self, totals: Sequence[str], steps: StepScope):
-        super().__init__(steps.members(ACTION), steps.members(STATE))
+        super().__init__(steps.members(ACTION), None if steps.open_labels else steps.members(STATE))
         self.totals = tuple(totals)
         self.steps = steps
 
@@ -510,7 +541,7 @@ def compile_rule_expr(text: str | bool | float, scope: RuleScope, where: Locatio
                 f"{', '.join(f'{f}(...)' for f in EPISODE_FUNCTIONS)}"
             )
         raise OpforError(
-            Diagnostic(where.shifted(exc.pos), f"in rule expression '{text}': {message}")
+            Diagnostic(where.shifted(exc.pos), f"in rule expression '{shown(text)}': {message}")
         ) from None
 
 

@@ -162,14 +162,17 @@ def build_report(
     episodes: int = 50,
     seed: int = 0,
     thresholds: Mapping[str, float] | None = None,
+    rules: list[Rule] | None = None,
 ) -> Report:
-    """Check ``source`` (and ``against``) against ``behavior`` over ``episodes`` seeded episodes."""
+    """Check ``source`` (and ``against``) against ``behavior`` over ``episodes`` seeded episodes.
+
+    ``rules`` replaces the behavior's own (e.g. ``load_rules(behavior, files)`` for ``--rules``)."""
     reference = load_reference(behavior)
     sources = [load_source(source)] + ([load_source(against)] if against is not None else [])
     if len(sources) == 2 and sources[0].name == sources[1].name:
         sources[1].name += " (against)"
     used = resolve_arena(arena, *sources)
-    rules = apply_thresholds(load_rules(reference), thresholds)
+    rules = apply_thresholds(rules if rules is not None else load_rules(reference), thresholds)
 
     def check(src: Source | Behavior) -> RetentionResult:
         return evaluate_retention(src, reference, used, episodes, seed, rules=rules)

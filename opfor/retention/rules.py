@@ -24,20 +24,23 @@ vocabulary (percepts, actions) and its labels (state names or tree paths).
 from __future__ import annotations
 
 import re
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from opfor.behavior import Behavior
+from opfor.behavior import Behavior, Vocabulary
+from opfor.behavior.base import RULES_KIND
 from opfor.behavior.expr import Binary, Call, ExprError, Node, Num, Unary, parse_expr
 from opfor.errors import Diagnostic, Diagnostics, Location, OpforError, did_you_mean
 from opfor.retention.lang import Compiler, EpisodeScope, StepScope, Value, compile_rule_expr
 from opfor.retention.measures import wilson_interval
 from opfor.retention.trace import EPISODE_TOTALS, Trace, step_columns
-from opfor.yamlio import YMap, load_yaml_text
+from opfor.yamlio import YMap, check_mapping, load_yaml_text, read_text
 
+RULES_FILE_KEYS = ("kind", "description", "rules")
 RULE_KEYS = ("description", "when", "expect", "per_episode", "threshold", "min_triggers")
 RULE_NAME = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.\-]*")
 MAX_VIOLATIONS = 5  # examples kept per rule for the report
@@ -256,8 +259,18 @@ def retention_node(behavior: Behavior) -> tuple[Any, Location]:
     return spec, loc
 
 
-def parse_rules(node: Any, where: Location, behavior: Behavior, diags: Diagnostics) -> list[Rule]:
-    """Validate and compile a ``retention`` mapping for ``behavior``'s vocabulary and labels."""
+def parse_rules(
+    node: Any,
+    where: Location,
+    behavior: Behavior | None,
+    diags: Diagnostics,
+    vocabulary: Vocabulary | None = None,
+) -> list[Rule]:
+    """Validate and compile a ``retention`` mapping for ``behavior``'s vocabulary and labels.
+
+    With no behavior (a rules file checked on its own), ``vocabulary`` gives the percepts and
+    actions, and any state name is accepted: states are checked where the rules are used.
+    """
     if node is None:
         return []
     if not isinstance(node, YMap):
@@ -268,8 +281,10 @@ def parse_rules(node: Any, where: Location, behavior: Behavior, diags: Diagnosti
             "      expect: prev(action) == reload\n      threshold: 0.95",
         )
         return []
-    vocab = behavior.vocabulary
-    steps = StepScope(step_columns(tuple(vocab.percepts)), vocab.actions, behavior.labels)
+    vocab = behavior.vocabulary if behavior is not None else vocabulary
+    assert vocab is not None, "parse_rules needs a behavior or a vocabulary"
+    labels = behavior.labels if behavior is not None else None
+    steps = StepScope(step_columns(tuple(vocab.percepts)), vocab.actions, labels)
     episodes = EpisodeScope(EPISODE_TOTALS, steps)
     rules = []
     for name, body in node.items():
@@ -308,9 +323,10 @@ def _parse_rule(
     min_triggers = 0
     if "min_triggers" in body:
         v = body["min_triggers"]
-        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+        if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v <= 10**9:
             diags.error(
-                body.value_loc("min_triggers"), f"'min_triggers' must be a whole number >= 0, got {v!r}"
+                body.value_loc("min_triggers"),
+                f"'min_triggers' must be a whole number from 0 to 1,000,000,000, got {v!r}",
             )
         else:
             min_triggers = v
@@ -406,11 +422,69 @@ def _fraction(body: YMap, key: str, where: str, at: Location, diags: Diagnostics
     return float(v)
 
 
-def load_rules(behavior: Behavior) -> list[Rule]:
-    """The compiled retention rules of a behavior; OpforError listing every problem."""
-    node, where = retention_node(behavior)
+def read_rules_file(path: str | Path, diags: Diagnostics, text: str | None = None) -> tuple[Any, Location]:
+    """The ``rules:`` node of a rules file (``kind: retention``) and where it is written.
+
+    Problems go to ``diags``; the node is None when there are no rules to read.
+    """
+    path = str(path)
+    try:
+        text = read_text(path, "rules file") if text is None else text
+        top = check_mapping(load_yaml_text(text, path), path, "rules file")
+    except OpforError as exc:
+        diags.extend(exc.diagnostics)
+        return None, Location(path, 1, 1)
+    if top.get("kind") != RULES_KIND:
+        diags.error(
+            top.value_loc("kind") if "kind" in top else top.location,
+            f"a rules file starts with 'kind: {RULES_KIND}', got {top.get('kind')!r}",
+        )
+        return None, top.location
+    for key in top:
+        if key not in RULES_FILE_KEYS:
+            diags.error(
+                top.key_loc(key),
+                f"unknown key '{key}' in a rules file{did_you_mean(str(key), RULES_FILE_KEYS)}; "
+                f"allowed: {', '.join(RULES_FILE_KEYS)}",
+            )
+    if not isinstance(top.get("rules"), YMap):
+        diags.error(
+            top.value_loc("rules") if "rules" in top else top.location,
+            "a rules file needs 'rules:', a mapping from rule names to rules (docs/retention.md)",
+        )
+        return None, top.location
+    return top["rules"], top.value_loc("rules")
+
+
+def check_rules_file(path: str | Path, vocabulary: Vocabulary) -> list[Rule]:
+    """Validate a rules file on its own terms (any state name is accepted); OpforError listing
+    every problem."""
     diags = Diagnostics()
-    rules = parse_rules(node, where, behavior, diags)
+    node, where = read_rules_file(path, diags)
+    rules = parse_rules(node, where, None, diags, vocabulary) if node is not None else []
+    diags.raise_if_errors()
+    return rules
+
+
+def load_rules(behavior: Behavior, files: Sequence[str | Path] = ()) -> list[Rule]:
+    """The compiled retention rules of a behavior: its own ``retention:``, those of the rules files
+    it includes, then those of ``files`` (``--rules FILE``); OpforError listing every problem,
+    a rule name defined twice included."""
+    diags = Diagnostics()
+    sources = [retention_node(behavior)]
+    sources += [read_rules_file(path, diags, text) for path, text in behavior.rule_files]
+    sources += [read_rules_file(path, diags) for path in files]
+    rules: list[Rule] = []
+    first: dict[str, Location] = {}
+    for node, where in sources:
+        for rule in parse_rules(node, where, behavior, diags) if node is not None else []:
+            if rule.name in first:
+                diags.error(
+                    rule.location, f"rule '{rule.name}' is defined twice (first at {first[rule.name]})"
+                )
+                continue
+            first[rule.name] = rule.location
+            rules.append(rule)
     diags.raise_if_errors()
     return rules
 

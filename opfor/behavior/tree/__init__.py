@@ -8,7 +8,7 @@ YAML, and ``docs/behavior-trees.md`` for both with a tick-by-tick example.
 """
 
 from opfor.behavior.tree.behavior import DEFAULT_LABEL, BehaviorTree
-from opfor.behavior.tree.build import KIND, build_behavior_tree
+from opfor.behavior.tree.build import KIND, build_behavior_tree, check_library, is_library
 from opfor.behavior.tree.nodes import FAILURE, INVALID, RUNNING, STATUS_NAMES, SUCCESS
 
 __all__ = [
@@ -21,4 +21,6 @@ __all__ = [
     "SUCCESS",
     "BehaviorTree",
     "build_behavior_tree",
+    "check_library",
+    "is_library",
 ]

@@ -39,11 +39,13 @@ class BehaviorTree(Behavior):
         description: str = "",
         retention: object = None,
         sources: dict[str, str] | None = None,
+        rule_files: tuple[tuple[str, str], ...] = (),
     ):
         self.name, self.source, self.text, self.vocabulary = name, source, text, vocabulary
         self.root, self.leaves, self.default_action = root, leaves, default_action
         self.description, self.retention_spec = description, retention
         self.sources = sources or {source: text}
+        self.rule_files = rule_files
         self.blackboard_names = tuple(blackboard)
         self.labels = (*(leaf.path for leaf in leaves), DEFAULT_LABEL)
         self._initial = list(blackboard.values())

@@ -18,13 +18,13 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from opfor.behavior.base import Vocabulary
+from opfor.behavior.base import RULES_KIND, Vocabulary, include_list, read_include
 from opfor.behavior.expr import compile_expr
 from opfor.behavior.tree import nodes as n
 from opfor.behavior.tree.behavior import BehaviorTree
 from opfor.behavior.tree.conditions import TreeScope, compile_truth
 from opfor.errors import Diagnostics, Location, OpforError, did_you_mean
-from opfor.yamlio import YMap, YSeq, load_yaml_text, read_text
+from opfor.yamlio import YMap, YSeq
 
 KIND = "behavior_tree"
 TOP_KEYS = (
@@ -77,6 +77,10 @@ KIND_HINTS = {
 NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 BLACKBOARD_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 RESERVED = {"and", "or", "not", "true", "false"}
+# Counts (duration, times, steps) are decisions: a billion is longer than any run; 'forever' is
+# how to say no limit. Blackboard values start finite and within what a float counts exactly.
+MAX_COUNT = 10**9
+MAX_VALUE = 1e15
 ELAPSED_HINT = " ('elapsed' is an action's own count: it is read in that action's until: and set:)"
 
 
@@ -120,50 +124,39 @@ class TreeBuilder:
         self.blackboard: dict[str, tuple[float | bool, Location]] = {}
         self.subtree_raw: dict[str, tuple[Any, Location, Unit]] = {}
         self.subtrees: dict[str, Spec | None] = {}
+        self.rule_files: list[tuple[str, str]] = []
+        self.rule_paths: set[Path] = set()
 
     # ------------------------------------------------------------------------------ pass 1: files
 
     def load_includes(self, unit: Unit, chain: tuple[Path, ...]) -> None:
-        """Load the files ``unit`` includes, depth first; an include chain that loops is an error."""
-        node = unit.node
-        items = node.get("include")
-        if items is None:
-            return
-        if not isinstance(items, YSeq):
-            self.diags.error(
-                node.value_loc("include"), "'include' must be a list of files, e.g. include: [common.yaml]"
-            )
-            return
+        """Load the files ``unit`` includes, depth first; an include chain that loops is an error.
+
+        A tree file gives its subtrees and blackboard; a rules file (``kind: retention``) its rules.
+        """
         loaded = {Path(u.path).resolve(): u for u in self.units}
-        for i, item in enumerate(items):
-            loc = items.item_loc(i)
-            if not isinstance(item, str) or not item:
-                self.diags.error(loc, f"an include must be a file path, got {item!r}")
-                continue
-            shown = str(Path(unit.path).parent / item)
-            key = Path(shown).resolve()
+        for item, loc in include_list(unit.node, self.diags):
+            key = (Path(unit.path).parent / item).resolve()
             if key in chain:
                 cycle = [*(str(p.name) for p in chain[chain.index(key) :]), key.name]
                 self.diags.error(loc, f"include cycle: {' -> '.join(cycle)}")
                 continue
-            if key in loaded:
+            if key in loaded or key in self.rule_paths:
                 continue
-            try:
-                text = read_text(shown, "included file")
-            except OpforError as exc:
-                self.diags.error(loc, f"cannot include '{item}': {exc.diagnostics[0].message} ({shown})")
+            read = read_include(item, loc, unit.path, self.diags)
+            if read is None:
                 continue
-            try:
-                data = load_yaml_text(text, shown)
-            except OpforError as exc:
-                self.diags.extend(exc.diagnostics)
+            shown, text, data = read
+            kind = data.get("kind")
+            if kind == RULES_KIND:
+                self.rule_paths.add(key)
+                self.rule_files.append((shown, text))
                 continue
-            kind = data.get("kind") if isinstance(data, YMap) else None
             if kind != KIND:
                 self.diags.error(
                     loc,
-                    f"'{item}' is not a behavior tree file (kind: {kind}); "
-                    f"only files with 'kind: {KIND}' can be included",
+                    f"'{item}' is not a behavior tree file or a rules file (kind: {kind}); a tree includes "
+                    f"files with 'kind: {KIND}' (subtrees, blackboard) or 'kind: {RULES_KIND}' (rules)",
                 )
                 continue
             included = Unit(shown, data, text)
@@ -227,13 +220,13 @@ class TreeBuilder:
                 self.diags.error(
                     loc, f"blackboard name '{name}' is declared twice (first at {self.blackboard[name][1]})"
                 )
-            elif isinstance(value, bool | int | float):
+            elif isinstance(value, bool) or (isinstance(value, int | float) and abs(value) <= MAX_VALUE):
                 self.blackboard[name] = (value, loc)
             else:
                 self.diags.error(
                     bb.value_loc(name),
-                    f"the initial value of blackboard name '{name}' must be a number or true/false, "
-                    f"got {value!r}",
+                    f"the initial value of blackboard name '{name}' must be true/false or a number "
+                    f"between -{MAX_VALUE:g} and {MAX_VALUE:g}, got {value!r}",
                 )
 
     # ------------------------------------------------------------------------------ pass 2: specs
@@ -265,12 +258,14 @@ class TreeBuilder:
         value = raw[key]
         if forever and value == "forever":
             return None
-        if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-            also = " or forever" if forever else ""
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_COUNT:
+            also = " (or forever)" if forever else ""
             self.diags.error(
-                raw.value_loc(key), f"'{key}' of {what} must be a whole number >= 1{also}, got {value!r}"
+                raw.value_loc(key),
+                f"'{key}' of {what} must be a whole number from 1 to {MAX_COUNT:,}{also}, got {value!r}",
             )
-        return value if isinstance(value, int) else None
+            return None
+        return value
 
     def _condition(self, raw: YMap, key: str, scope: TreeScope, what: str) -> tuple[Any, str] | None:
         value = raw[key]
@@ -723,7 +718,7 @@ class TreeBuilder:
         self.load_includes(self.main, (Path(self.main.path).resolve(),))
         self.gather()
         default = None
-        library = "root" not in node and "default_action" not in node and "subtrees" in node
+        library = is_library(node)
         if library:
             self.diags.error(
                 node.location,
@@ -766,7 +761,30 @@ class TreeBuilder:
             description=str(node.get("description", "")),
             retention=node.get("retention"),
             sources={u.path: u.text for u in self.units},
+            rule_files=tuple(self.rule_files),
         )
+
+
+def is_library(node: YMap) -> bool:
+    """A tree file with subtrees (or a blackboard) and no root: used through ``include:`` only."""
+    return (
+        "root" not in node and "default_action" not in node and ("subtrees" in node or "blackboard" in node)
+    )
+
+
+def check_library(node: YMap, path: str, text: str, vocab: Vocabulary, diags: Diagnostics) -> int:
+    """Validate a library file on its own terms (its subtrees, blackboard and includes, with no
+    root); problems go to ``diags``. Returns how many subtrees it defines."""
+    builder = TreeBuilder(node, path, text, vocab, diags)
+    builder._check_keys(node, TOP_KEYS, "a behavior tree")
+    builder.load_includes(builder.main, (Path(path).resolve(),))
+    builder.gather()
+    builder.parse_all(report_missing_root=False)
+    builder.check_subtree_cycles()
+    for spec in builder.subtrees.values():
+        builder.check_parallels(spec)
+        builder.check_paths(spec)
+    return sum(unit is builder.main for _raw, _loc, unit in builder.subtree_raw.values())
 
 
 def build_behavior_tree(
