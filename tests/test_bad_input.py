@@ -7,6 +7,7 @@ files that are empty, lists, binary or not UTF-8, exponent numbers, include-only
 
 from __future__ import annotations
 
+import importlib
 import json
 import time
 import tracemalloc
@@ -362,8 +363,8 @@ def test_record_with_a_negative_seed_leaves_no_dataset(tmp_path, capsys):
 def test_arguments_are_checked_before_any_work(args, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     existing = write(tmp_path, "keep me\n", "notes.txt")
-    import opfor.clone  # torch: the import is not the command's work
-    import opfor.retention.report
+    for module in ("opfor.clone", "opfor.retention.report"):  # torch: importing is not the command's work
+        importlib.import_module(module)
 
     start = time.perf_counter()
     code, _, err = run([a.replace("{file}", str(existing)) for a in args], capsys)
