@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from dataclasses import asdict
 from pathlib import Path
@@ -36,6 +37,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser("show", help="print a behavior as a mermaid or graphviz diagram")
     p.add_argument("behavior", metavar="BEHAVIOR")
     p.add_argument("--format", choices=("mermaid", "dot"), default="mermaid")
+    p.add_argument(
+        "--labels", action="store_true", help="list the behavior's labels, each as a retention rule names it"
+    )
     p.set_defaults(func=cmd_show)
 
 
@@ -198,6 +202,19 @@ def print_results(results: list[EpisodeResult], title: str, as_json: bool = Fals
 
 
 def cmd_show(args: argparse.Namespace) -> int:
-    """Print the behavior's diagram."""
-    print(load_checked_behavior(args.behavior).diagram(args.format))
+    """Print the behavior's diagram (or, with ``--labels``, its labels as rules name them)."""
+    behavior = load_checked_behavior(args.behavior)
+    if args.labels:
+        width = max(len(label) for label in behavior.labels)
+        for label in behavior.labels:
+            print(f"{label:<{width}}  label == {rule_name(label)}")
+        return 0
+    print(behavior.diagram(args.format))
     return 0
+
+
+def rule_name(label: str) -> str:
+    """A label as a retention rule writes it: bare when it is one word, else quoted."""
+    if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", label) and label not in ("and", "or", "not", "true", "false"):
+        return label
+    return f'"{label}"' if "'" in label else f"'{label}'"

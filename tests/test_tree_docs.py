@@ -67,3 +67,13 @@ def test_the_tutorial_builds_the_shipped_tree():
     assert listing == shipped
     named = re.search(r"```\n(root/engage/fire.*?)```", TUTORIAL, flags=re.S).group(1)
     assert tuple(named.split()) == load_behavior(ROOT / "behaviors" / "killbox_bt.yaml", VOCABULARY).labels
+
+
+def test_the_tutorials_quoted_mean_is_what_both_behaviors_score():
+    from opfor.arena import ArenaConfig
+    from opfor.evaluate import BehaviorAgent, rollout, summarize
+
+    quoted = float(re.search(r"mean return ([0-9.]+) over these ten", TUTORIAL).group(1))
+    for name in ("killbox_bt.yaml", "killbox_fsm.yaml"):
+        b = load_behavior(ROOT / "behaviors" / name, VOCABULARY)
+        assert round(summarize(rollout(BehaviorAgent(b), ArenaConfig(), 10, 0))["mean"], 2) == quoted

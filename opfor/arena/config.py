@@ -76,7 +76,7 @@ class RewardConfig:
 
     enemy_kill: float = field(1.0, "shooting an enemy", min=-1e6, max=1e6)
     friendly_kill: float = field(-4.0, "shooting an ally", min=-1e6, max=1e6)
-    miss: float = field(-2.0, "firing and hitting nothing (dry fire included, min=-1e6, max=1e6)")
+    miss: float = field(-2.0, "firing and hitting nothing (dry fire included)", min=-1e6, max=1e6)
     reload_with_shots: float = field(
         1.0, "reloading with shots fired since the last reload", min=-1e6, max=1e6
     )
