@@ -431,9 +431,14 @@ def test_every_rule_in_the_documentation_compiles(fsm):
     # Tree examples name the reference tree's paths; parsing needs only a vocabulary and labels.
     tree = SimpleNamespace(vocabulary=VOCABULARY, labels=TREE_LABELS)
     for block in blocks:
+        diags = Diagnostics()
+        if "kind: retention" in block:  # a rules file: checked on its own, any state name accepted
+            node = load_yaml_text(block, "docs/retention.md")
+            rules = parse_rules(node["rules"], node.location, None, diags, VOCABULARY)
+            assert not diags.errors, [str(d) for d in diags.errors]
+            continue
         text = block if block.startswith("retention:") else "retention:\n" + block
         node = load_yaml_text(text, "docs/retention.md")
-        diags = Diagnostics()
         behavior = tree if "in_state(root/" in block else fsm
         rules = parse_rules(node["retention"], node.location, behavior, diags)
         assert not diags.errors, [str(d) for d in diags.errors]
