@@ -190,7 +190,7 @@ _BARS = " ▁▂▃▄▅▆▇█"
 
 def _sparkline(counts: list[int]) -> str:
     top = max(counts) or 1
-    return "".join(_BARS[round(8 * c / top)] if c else "·" for c in counts)
+    return "".join(_BARS[max(1, round(8 * c / top))] if c else "·" for c in counts)
 
 
 def _print_demonstrations(info: dict, console: Console) -> None:
@@ -211,7 +211,7 @@ def _print_demonstrations(info: dict, console: Console) -> None:
         f"return: mean {r['mean']:.2f}{ci}  median {r['median']:.2f}  min {r['min']:.2f}  "
         f"max {r['max']:.2f}  std {r['std']:.2f}"
     )
-    t = Table(title="continuous actions (histogram over the action space's range, 10 bins)")
+    t = Table(title="actions (histograms: 10 bins over the action space)")
     for col in ("action", "range", "mean", "std", "min", "max", "histogram"):
         t.add_column(col, justify="left" if col in ("action", "histogram") else "right")
     for a in info["actions"]:

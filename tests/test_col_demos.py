@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import gymnasium as gym
@@ -211,7 +212,9 @@ def demos_args(*argv: str) -> argparse.Namespace:
     return parser.parse_args(list(argv))
 
 
-def test_demos_command_records_and_reports(tmp_path, capsys):
+def test_demos_command_records_and_reports(tmp_path, capsys, minari_root):
+    import minari
+
     out = tmp_path / "cmd"
     assert (
         demos_command(
@@ -221,6 +224,15 @@ def test_demos_command_records_and_reports(tmp_path, capsys):
     )
     assert f"{out}: 2 episodes" in capsys.readouterr().out
     assert load_demonstrations(out, make_task_env("lunar-sparse")).num_episodes == 2
+    again = demos_args(
+        "--env", "lunar-sparse", "--episodes", "3", "--out", str(out), "--resume", "--no-progress"
+    )
+    assert demos_command(again) == 0
+    assert f"{out}: 3 episodes" in capsys.readouterr().out
+    exported = demos_args("--env", "lunar-sparse", "--episodes", "3", "--out", str(out), "--resume",
+                          "--no-progress", "--minari", "me/sparse-v0")  # fmt: skip
+    assert demos_command(exported) == 0
+    assert minari.load_dataset("me/sparse-v0").total_episodes == 3
 
 
 # -- bad input -------------------------------------------------------------------------------------
@@ -287,3 +299,288 @@ def test_scripted_intervener_takes_over_past_the_tilt():
     assert iv.act(upright, agent) is not None and iv.act(upright, agent) is not None
     assert iv.act(upright, agent) is None
     assert iv.steps_taken_over == 3
+
+
+# -- a behavior on the continuous kill-box ---------------------------------------------------------
+@pytest.fixture(scope="module")
+def killbox_demos(tmp_path_factory) -> Path:
+    """Two episodes of the reference state machine on killbox-continuous."""
+    from tests.conftest import FSM_PATH
+
+    out = tmp_path_factory.mktemp("kb") / "demos"
+    return record_demonstrations(
+        "killbox-continuous", out, episodes=2, demonstrator=str(FSM_PATH), seed=1, progress=False
+    )
+
+
+def test_behavior_demonstrations_are_the_discrete_episodes(killbox_demos, fsm):
+    """The recorded continuous episode is the state machine's discrete one, through the mapping."""
+    from opfor.arena import KillBoxEnv
+    from opfor.arena.continuous import continuous_actions
+
+    d = load_demonstrations(killbox_demos, make_task_env("killbox-continuous"))
+    env = KillBoxEnv()
+    obs, _ = env.reset(seed=episode_seed(1, 0))
+    fsm.reset()
+    rows = np.flatnonzero(d.episode == 0)
+    for i in rows:
+        assert np.array_equal(obs, d.observations[i])
+        a = fsm.act(env.percept_reader.read(obs))
+        assert np.array_equal(d.actions[i], continuous_actions(a))
+        obs, r, *_ = env.step(a)
+        assert np.float32(r) == d.rewards[i]
+    meta = json.loads((killbox_demos / "meta.json").read_text())
+    assert meta["behavior"]["name"] == "killbox" and meta["arena"]["config"]["name"] == "killbox"
+    assert meta["demonstrator"]["mapping"]["discrete_to_continuous"][1] == [0.0, 1.0, -1.0, -1.0]
+
+
+def test_a_kill_box_recording_loads_as_continuous_demonstrations(tmp_path, small_arena, fsm_path):
+    """`opfor record`'s datasets of an authored behavior are demonstrations of killbox-continuous."""
+    from opfor.arena.continuous import KillBoxContinuousEnv, continuous_actions
+    from opfor.data import record_dataset
+
+    ds = record_dataset(fsm_path, tmp_path / "rec", arena=small_arena, steps=400, progress=False)
+    d = load_demonstrations(ds, KillBoxContinuousEnv(config=small_arena))
+    rec = load_dataset(ds)
+    assert np.array_equal(d.actions, continuous_actions(rec.column("actions")))
+    assert np.array_equal(d.observations, rec.column("obs")) and len(d) == rec.num_steps
+    fewer_rays = replace(small_arena, sensor=replace(small_arena.sensor, rays=11))
+    with pytest.raises(OpforError) as exc:
+        load_demonstrations(ds, KillBoxContinuousEnv(config=fewer_rays))
+    assert "observation space" in one_line(exc) and "(57,)" in str(exc.value)
+
+
+def test_a_behavior_file_that_does_not_fit_the_kill_box(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(
+        "kind: state_machine\nname: bad\ninitial: a\nstates:\n  a:\n    action: jump\n"
+        "    transitions:\n      - to: a\n        when: enemy_ahaed\n"
+    )
+    with pytest.raises(OpforError) as exc:
+        record_demonstrations(
+            "killbox-continuous", tmp_path / "o", episodes=1, demonstrator=str(bad), progress=False
+        )
+    text = str(exc.value)
+    assert f"{bad}:6:" in text and "jump" in text and "enemy_ahaed" in text
+    assert not (tmp_path / "o").exists()
+
+
+def test_a_behavior_demonstrates_only_the_kill_box(tmp_path, fsm_path):
+    with pytest.raises(OpforError) as exc:
+        record_demonstrations(
+            "lunar-dense", tmp_path / "o", episodes=1, demonstrator=str(fsm_path), progress=False
+        )
+    assert "demonstrates the kill-box" in one_line(exc)
+
+
+def test_a_missing_behavior_file(tmp_path):
+    with pytest.raises(OpforError) as exc:
+        record_demonstrations(
+            "killbox-continuous",
+            tmp_path / "o",
+            episodes=1,
+            demonstrator=str(tmp_path / "nope.yaml"),
+            progress=False,
+        )
+    assert "nope.yaml" in one_line(exc)
+
+
+# -- Minari ----------------------------------------------------------------------------------------
+@pytest.fixture
+def minari_root(tmp_path, monkeypatch) -> Path:
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+@pytest.mark.parametrize("task", ["lunar-sparse", "killbox-continuous"])
+def test_minari_out_and_back_in(task, dense, killbox_demos, tmp_path, minari_root):
+    import minari
+
+    from opfor.data import export_minari
+
+    src = (
+        killbox_demos
+        if task == "killbox-continuous"
+        else record_demonstrations("lunar-sparse", tmp_path / "sparse", episodes=2, seed=3, progress=False)
+    )
+    path = export_minari(src, f"opfor/{task}-v0")
+    md = minari.load_dataset(f"opfor/{task}-v0")
+    env = md.recover_environment()  # the task's env, the sparse wrapper included
+    ours = load_demonstrations(src)
+    for source in (f"opfor/{task}-v0", path, path / "data"):
+        back = load_demonstrations(source, env)
+        assert back.source == str(source)
+        for field in ("observations", "actions", "rewards", "next_observations", "terminated", "truncated"):
+            assert np.array_equal(getattr(back, field), getattr(ours, field)), field
+    if task == "lunar-sparse":
+        assert type(env).__name__ == "SparseEpisodeReward"
+
+
+@pytest.mark.filterwarnings("ignore:.*(author|code_permalink|email).*:UserWarning")
+def test_a_users_own_minari_dataset_loads(minari_root):
+    """A dataset made with Minari's own API (no opfor), e.g. someone's LunarLander episodes."""
+    import minari
+    from minari.data_collector import EpisodeBuffer
+
+    env = gym.make("LunarLanderContinuous-v3")
+    rng = np.random.default_rng(0)
+    buffers = []
+    for k in range(3):
+        obs, _ = env.reset(seed=k)
+        o, a, r, te, tr = [obs], [], [], [], []
+        while True:
+            act = rng.uniform(-1, 1, 2).astype(np.float32)
+            obs, rew, terminated, truncated, _ = env.step(act)
+            o.append(obs), a.append(act), r.append(rew), te.append(terminated), tr.append(truncated)
+            if terminated or truncated:
+                break
+        buffers.append(EpisodeBuffer(id=k, seed=k, observations=np.array(o), actions=np.array(a),
+                                     rewards=r, terminations=te, truncations=tr))  # fmt: skip
+    minari.create_dataset_from_buffers("someone/lunar-random-v0", buffers, env=env, data_format="arrow")
+    d = load_demonstrations("someone/lunar-random-v0", make_task_env("lunar-dense"))
+    assert d.num_episodes == 3 and len(d) == sum(len(b.actions) for b in buffers)
+    assert np.array_equal(d.actions[: len(buffers[0].actions)], buffers[0].actions)
+    with pytest.raises(OpforError) as exc:
+        load_demonstrations("someone/lunar-random-v0", make_task_env("killbox-continuous"))
+    assert "someone/lunar-random-v0" in one_line(exc) and "does not match" in str(exc.value)
+
+
+def test_no_such_minari_dataset(minari_root):
+    with pytest.raises(OpforError) as exc:
+        load_demonstrations("someone/nothing-v0")
+    assert "no local Minari dataset" in one_line(exc)
+
+
+# -- a person at the keyboard, headless ------------------------------------------------------------
+@pytest.fixture
+def headless(monkeypatch):
+    monkeypatch.setenv("SDL_VIDEODRIVER", "dummy")
+    import pygame
+
+    yield pygame
+    pygame.display.quit()
+
+
+def _key(pygame, down: bool, name: str):
+    return pygame.event.Event(pygame.KEYDOWN if down else pygame.KEYUP, key=pygame.key.key_code(name))
+
+
+def test_keyboard_demonstrator_reads_posted_keys(headless):
+    from opfor.col.demonstrators import KeyboardDemonstrator, SessionClosed
+
+    pg = headless
+    env = make_task_env("lunar-dense", render_mode="rgb_array")
+    demo = KeyboardDemonstrator(env, fps=0)
+    obs, _ = env.reset(seed=0)
+    pg.event.post(_key(pg, True, "up"))  # the first key starts the episode (and is held)
+    demo.reset(obs, 0)
+    assert np.array_equal(demo.act(obs), [1.0, 0.0])
+    pg.event.post(_key(pg, True, "left"))
+    assert np.array_equal(demo.act(obs), [1.0, -1.0])
+    pg.event.post(_key(pg, False, "up"))
+    pg.event.post(_key(pg, False, "left"))
+    pg.event.post(_key(pg, True, "right"))
+    assert np.array_equal(demo.act(obs), [-1.0, 1.0])
+    assert pg.display.get_surface().get_size() == (600, 400)
+    pg.event.post(_key(pg, True, "escape"))
+    with pytest.raises(SessionClosed):
+        demo.act(obs)
+    demo.close()
+
+
+def test_keyboard_on_the_kill_box(headless):
+    from opfor.col.demonstrators import KeyboardDemonstrator
+
+    pg = headless
+    env = make_task_env("killbox-continuous", render_mode="rgb_array")
+    demo = KeyboardDemonstrator(env, fps=0)
+    obs, _ = env.reset(seed=0)
+    pg.event.post(_key(pg, True, "space"))
+    demo.reset(obs, 0)
+    pg.event.post(_key(pg, True, "up"))
+    pg.event.post(_key(pg, True, "left"))
+    assert np.array_equal(demo.act(obs), [1.0, 1.0, 1.0, -1.0])
+    pg.event.post(_key(pg, False, "space"))
+    pg.event.post(_key(pg, True, "r"))
+    assert np.array_equal(demo.act(obs), [1.0, 1.0, -1.0, 1.0])
+    demo.close()
+
+
+def _pressing_a_key_at_every_poll(monkeypatch, pygame):
+    """The person presses (and releases) a key that flies nothing, over and over: episodes start."""
+    from opfor.col.demonstrators import KeyboardWindow
+
+    real = KeyboardWindow.poll
+
+    def poll(self):
+        pygame.event.post(_key(pygame, True, "a"))
+        pygame.event.post(_key(pygame, False, "a"))
+        return real(self)
+
+    monkeypatch.setattr(KeyboardWindow, "poll", poll)
+
+
+def test_human_demonstrations_record_headless(headless, monkeypatch, tmp_path, capsys):
+    _pressing_a_key_at_every_poll(monkeypatch, headless)
+    out = tmp_path / "human"
+    args = demos_args(
+        "--env", "lunar-dense", "--episodes", "2", "--out", str(out), "--human", "--fps", "0", "--no-progress"
+    )
+    assert demos_command(args) == 0
+    d = load_demonstrations(out, make_task_env("lunar-dense"))
+    assert d.num_episodes == 2 and np.all(d.actions == [-1.0, 0.0])  # nobody touched the engines
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["demonstrator"]["kind"] == "human" and meta["recording"]["shard_episodes"] == 1
+    assert len(list((out / "shards").glob("shard-*"))) == 2
+
+
+def test_closing_the_window_keeps_the_finished_episodes(headless, monkeypatch, tmp_path):
+    from opfor.col.demonstrators import KeyboardDemonstrator, SessionClosed
+
+    _pressing_a_key_at_every_poll(monkeypatch, headless)
+    real = KeyboardDemonstrator.reset
+
+    def reset(self, obs, seed):
+        if self.episode == 1:  # the person closes the window before the third episode
+            raise SessionClosed
+        real(self, obs, seed)
+
+    monkeypatch.setattr(KeyboardDemonstrator, "reset", reset)
+    out = tmp_path / "closed"
+    with pytest.raises(KeyboardInterrupt):
+        record_demonstrations("lunar-dense", out, episodes=3, demonstrator="human", fps=0, progress=False)
+    assert len(list((out / "shards").glob("shard-*"))) == 2
+    monkeypatch.setattr(KeyboardDemonstrator, "reset", real)
+    record_demonstrations(
+        "lunar-dense", out, episodes=3, demonstrator="human", fps=0, progress=False, resume=True
+    )
+    assert load_demonstrations(out).num_episodes == 3
+
+
+def test_keyboard_intervener_takes_over_while_shift_is_held(headless):
+    from opfor.col.intervention import KeyboardIntervener
+
+    pg = headless
+    env = make_task_env("lunar-dense", render_mode="rgb_array")
+    iv = KeyboardIntervener(env, fps=0)
+    assert isinstance(iv, Intervener)
+    obs, _ = env.reset(seed=0)
+    iv.reset(obs)
+    agent = np.array([0.3, 0.3], np.float32)
+    pg.event.post(_key(pg, True, "up"))
+    assert iv.act(obs, agent) is None  # flying keys alone do not take over
+    pg.event.post(_key(pg, True, "left shift"))
+    assert np.array_equal(iv.act(obs, agent), [1.0, 0.0])
+    pg.event.post(_key(pg, False, "left shift"))
+    assert iv.act(obs, agent) is None
+    assert iv.steps_taken_over == 1
+    iv.close()
+
+
+def test_human_needs_a_task_with_keys(headless, tmp_path):
+    with pytest.raises(OpforError) as exc:
+        record_demonstrations(
+            "Pendulum-v1", tmp_path / "p", episodes=1, demonstrator="human", fps=0, progress=False
+        )
+    assert "no keyboard controls" in one_line(exc)

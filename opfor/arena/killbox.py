@@ -329,18 +329,20 @@ class KillBoxEnv(gym.Env):
         """Carry out one decision; return (obs, reward, terminated, truncated, info)."""
         c = self.config
         a = int(action)
-        self.last_events = 0
-        self.last_shot = None
-        reward = 0.0
-        if a == FIRE:
-            reward = self._fire()
-        elif a == RELOAD:
-            reward = self._reload()
-        elif not 0 <= a < len(ACTIONS):
+        if not 0 <= a < len(ACTIONS):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         speed = c.agent.forward_speed if a == FORWARD else -c.agent.backward_speed if a == BACKWARD else 0.0
         turn = math.radians(c.agent.turn_rate) * c.dt
         turn = turn if a == TURN_LEFT else -turn if a == TURN_RIGHT else 0.0
+        return self._decide(a == FIRE, a == RELOAD, speed, turn)
+
+    def _decide(self, fire: bool, reload: bool, speed: float, turn: float):
+        """One decision of any action space: fire or reload, then move at ``speed`` m/s along the
+        heading, turning ``turn`` radians per physics substep (the continuous kill-box shares it)."""
+        c = self.config
+        self.last_events = 0
+        self.last_shot = None
+        reward = self._fire() if fire else self._reload() if reload else 0.0
         body, space, dt = self.agent, self.space, c.dt
         self._new_wall_contacts = 0
         for _ in range(c.process_interval):

@@ -182,12 +182,13 @@ def _from_opfor(path: Path, source: str, env: gym.Env | None) -> Demonstrations:
     action_space = ds.action_space
     if ds.kind != "demonstrations":
         # A kill-box recording of `opfor record`: its discrete actions through the shipped mapping.
-        from opfor.arena.continuous import KillBoxContinuousEnv, continuous_actions
+        from opfor.arena.continuous import action_space as continuous_space
+        from opfor.arena.continuous import continuous_actions
 
         if not isinstance(action_space, spaces.Discrete):
             raise _fail(source, "is a recording whose actions are not the kill-box's discrete ones")
         actions = continuous_actions(actions)
-        action_space = KillBoxContinuousEnv.ACTION_SPACE
+        action_space = continuous_space()
     return _finish(
         source,
         obs,
@@ -280,6 +281,9 @@ def load_demonstrations(source: str | Path, env: gym.Env | None = None) -> Demon
     from minari.dataset.minari_dataset import parse_dataset_id
     from minari.storage import get_dataset_path
 
+    from opfor.data.minari_export import absolute_minari_root
+
+    absolute_minari_root()
     try:
         parse_dataset_id(text)
         local = Path(get_dataset_path(text))
@@ -308,6 +312,18 @@ def _action_names(env: gym.Env) -> list[str]:
     if is_continuous_lander(env):
         return ["main engine", "lateral engines"]
     return [f"a{i}" for i in range(env.action_space.shape[0])]
+
+
+def _arena_meta(env: gym.Env) -> dict[str, Any] | None:
+    """The kill-box arena's block of ``meta.json``, as a recording has it; None for other tasks."""
+    from opfor.arena import KillBoxEnv
+
+    inner = env.unwrapped
+    if not isinstance(inner, KillBoxEnv):
+        return None
+    from opfor.data.record import _resolve_arena
+
+    return _resolve_arena(inner.config, None)[1]
 
 
 def make_demonstrator(
@@ -425,7 +441,7 @@ def record_demonstrations(
     if episodes < 1:
         raise OpforError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out)
-    env = make_task_env(task)
+    env = make_task_env(task, render_mode="rgb_array") if demonstrator == HUMAN else make_task_env(task)
     demo = None
     try:
         demo = make_demonstrator(demonstrator, task, env, fps=fps)
@@ -443,7 +459,7 @@ def record_demonstrations(
             shard_episodes=shard_episodes,
             command=_command(task, out, episodes, demonstrator, seed),
             behavior=getattr(demo, "behavior_meta", None),
-            arena=getattr(demo, "arena_meta", None),
+            arena=_arena_meta(env),
         )
         started = time.perf_counter()
         with EpisodeWriter(out, meta, resume=resume) as writer:

@@ -9,18 +9,19 @@ the expert buffer.
 - :class:`ScriptedIntervener`: takes over while a condition on the observation holds, acting as
   a given expert would (for tests and for experiments without a person), e.g. when the lander
   tilts past a threshold, with the LunarLander heuristic: :meth:`ScriptedIntervener.lander_tilt`.
-- :class:`~opfor.col.keyboard.KeyboardIntervener`: a person watches the agent in a pygame window
-  and flies it while they hold the take-over key.
+- :class:`KeyboardIntervener`: a person watches the agent in a pygame window and flies it
+  while they hold Shift (the task's keys of ``opfor col demos --human``).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from typing import Protocol, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 
-from opfor.col.demonstrators import lander_heuristic
+from opfor.col.demonstrators import KeyboardWindow, lander_heuristic
 
 
 @runtime_checkable
@@ -75,3 +76,42 @@ class ScriptedIntervener:
             return None
         self.steps_taken_over += 1
         return np.asarray(self.expert(obs), np.float32)
+
+
+class KeyboardIntervener:
+    """A person watches the agent fly in a pygame window and takes over while they hold Shift.
+
+    ``env`` is the env the agent acts in, made with ``render_mode="rgb_array"``; every step the
+    window shows it at the task's speed (``fps``; 0: as fast as the machine goes). While a
+    take-over key is held the task's keys (:data:`~opfor.col.demonstrators.KEY_MAPS`) fly it.
+    Closing the window or Esc raises :class:`~opfor.col.demonstrators.SessionClosed` (a
+    ``KeyboardInterrupt``: the trainer stops as on Ctrl-C).
+    """
+
+    def __init__(
+        self,
+        env: gym.Env,
+        fps: float | None = None,
+        takeover_keys: Sequence[str] = ("left shift", "right shift"),
+    ):
+        self.window = KeyboardWindow(env, fps, "opfor col: hold Shift to take over")
+        self.takeover = {self.window.pg.key.key_code(k) for k in takeover_keys}
+        self.steps_taken_over = 0
+
+    def reset(self, obs: np.ndarray) -> None:
+        """A new episode: nothing to carry over."""
+
+    def act(self, obs: np.ndarray, agent_action: np.ndarray) -> np.ndarray | None:
+        """Show the agent; the person's action while a take-over key is held, else None."""
+        taking = bool(self.window.poll() & self.takeover)
+        self.window.show(
+            "you have the controls" if taking else f"agent flying; hold Shift ({self.window.keys.help})"
+        )
+        if not taking:
+            return None
+        self.steps_taken_over += 1
+        return self.window.action()
+
+    def close(self) -> None:
+        """Close the window."""
+        self.window.close()
