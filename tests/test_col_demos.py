@@ -417,7 +417,7 @@ def test_minari_out_and_back_in(task, dense, killbox_demos, tmp_path, minari_roo
         assert type(env).__name__ == "SparseEpisodeReward"
 
 
-@pytest.mark.filterwarnings("ignore:.*(author|code_permalink|email).*:UserWarning")
+@pytest.mark.filterwarnings("ignore::UserWarning")
 def test_a_users_own_minari_dataset_loads(minari_root):
     """A dataset made with Minari's own API (no opfor), e.g. someone's LunarLander episodes."""
     import minari
