@@ -358,18 +358,19 @@ class KillBoxEnv(gym.Env):
 
     def step(self, action: int):
         """Carry out one decision; return (obs, reward, terminated, truncated, info)."""
-        c = self.config
         a = int(action)
-        self.last_events = 0
-        self.last_shot = None
-        reward = 0.0
-        if a == FIRE:
-            reward = self._fire()
-        elif a == RELOAD:
-            reward = self._reload()
-        elif not 0 <= a < len(ACTIONS):
+        if not 0 <= a < len(ACTIONS):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         speed, turn = self._motion[a]
+        return self._decide(a == FIRE, a == RELOAD, speed, turn)
+
+    def _decide(self, fire: bool, reload: bool, speed: float, turn: float):
+        """One decision of any action space: fire or reload, then move at ``speed`` m/s along the
+        heading, turning ``turn`` radians per physics substep (the continuous kill-box shares it)."""
+        c = self.config
+        self.last_events = 0
+        self.last_shot = None
+        reward = self._fire() if fire else self._reload() if reload else 0.0
         body, space, dt = self._cp_body, self._cp_space, c.dt
         set_velocity, space_step = _chipmunk.cpBodySetVelocity, _chipmunk.cpSpaceStep
         self._new_wall_contacts = 0
