@@ -281,6 +281,11 @@ def accuracy_report(
 
 def check_dataset(dataset: Dataset, arena: ArenaConfig | None = None) -> None:
     """Refuse a dataset whose spaces do not fit its arena, or that was recorded in another arena."""
+    if dataset.kind != "recording":
+        raise OpforError(
+            f"{dataset.path}: holds {dataset.kind} with continuous actions, not a recording of a behavior",
+            hint="clone a dataset of `opfor record`; `opfor col train --demos DIR` trains on demonstrations",
+        )
     obs = dataset.observation_space
     if len(obs.shape) != 1:
         raise OpforError(f"{dataset.path}: observations of shape {obs.shape} are not flat vectors")

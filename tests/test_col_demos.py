@@ -277,6 +277,12 @@ def test_corrupt_shard(dense, tmp_path):
     assert "actions.npy" in one_line(exc) and "corrupt" in str(exc.value)
 
 
+def test_demonstrations_are_not_for_cloning(dense, tmp_path, capsys):
+    assert main(["clone", str(dense), "--policy", "mlp", "--out", str(tmp_path / "run")]) == 1
+    err = capsys.readouterr().err
+    assert f"{dense}: holds demonstrations with continuous actions" in err and "Traceback" not in err
+
+
 def test_scripted_demonstrator_only_flies_the_lander(tmp_path):
     with pytest.raises(OpforError, match="flies LunarLander"):
         record_demonstrations("Pendulum-v1", tmp_path / "p", episodes=1, progress=False)
