@@ -347,39 +347,21 @@ def make_demonstrator(
     return BehaviorDemonstrator(demonstrator, env)
 
 
-class _EpisodeBar:
-    """A rich progress bar of episodes with the running mean return, or nothing."""
+def _episode_bar(enabled: bool, total: int, done: int, title: str) -> tuple[Any, Any]:
+    """A rich progress bar of episodes with the running mean return (disabled: draws nothing)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    def __init__(self, enabled: bool, total: int, done: int, title: str):
-        self.bar = None
-        if not enabled:
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[note]}"),
-            TimeElapsedColumn(),
-            console=Console(stderr=True),
-        )
-        self.task = self.bar.add_task(title, total=total, completed=done, note="")
-
-    def episode(self, returns: list[float]) -> None:
-        """One more episode done."""
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, note=f"mean return {np.mean(returns):.1f}")
-
-    def __enter__(self) -> _EpisodeBar:
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+    bar = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+    )
+    return bar, bar.add_task(title, total=total, completed=done, note="")
 
 
 def _command(task: str, out: Path, episodes: int, demonstrator: str, seed: int) -> str:
@@ -465,12 +447,13 @@ def record_demonstrations(
         with EpisodeWriter(out, meta, resume=resume) as writer:
             first = writer.episodes_done
             returns: list[float] = []
-            with _EpisodeBar(progress, episodes, min(first, episodes), f"demonstrating {task}") as bar:
+            bar, bar_task = _episode_bar(progress, episodes, min(first, episodes), f"demonstrating {task}")
+            with bar:
                 for k in range(first, episodes):
                     columns = play_episode(env, demo, episode_seed(seed, k), k)
                     writer.add(columns)
                     returns.append(float(np.sum(columns["rewards"], dtype=np.float64)))
-                    bar.episode(returns)
+                    bar.update(bar_task, advance=1, note=f"mean return {np.mean(returns):.1f}")
             meta["timing"] = {
                 "wall_s": round(time.perf_counter() - started, 3),
                 "episodes_played": len(returns),

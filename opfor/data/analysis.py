@@ -126,9 +126,26 @@ def action_histograms(actions: np.ndarray, low: np.ndarray, high: np.ndarray, na
     return rows
 
 
+def _sizes(ds: Dataset) -> dict[str, Any]:
+    """Steps, episodes, shards, bytes, episode lengths and how the episodes ended."""
+    terminated = sum(1 for s in ds.shards for e in s.episode_rows if e[4])
+    return {
+        "steps": ds.num_steps,
+        "episodes": ds.num_episodes,
+        "shards": len(ds.shards),
+        "bytes": sum(f.stat().st_size for f in ds.path.rglob("*") if f.is_file()),
+        "episode_length": {
+            "mean": float(ds.episode_lengths.mean()),
+            "min": int(ds.episode_lengths.min()),
+            "max": int(ds.episode_lengths.max()),
+        },
+        "terminated": terminated,
+        "truncated": ds.num_episodes - terminated,
+    }
+
+
 def _demonstrations_info(ds: Dataset) -> dict[str, Any]:
     meta = ds.meta
-    terminated = sum(1 for s in ds.shards for e in s.episode_rows if e[4])
     returns = ds.episode_returns
     space = ds.action_space
     actions = np.concatenate([np.asarray(s.actions) for s in ds.shards])
@@ -144,17 +161,7 @@ def _demonstrations_info(ds: Dataset) -> dict[str, Any]:
         else {k: meta["behavior"][k] for k in ("name", "kind", "source", "sha256")},
         "seed": meta["recording"]["seed"],
         "versions": meta["versions"],
-        "steps": ds.num_steps,
-        "episodes": ds.num_episodes,
-        "shards": len(ds.shards),
-        "bytes": sum(f.stat().st_size for f in ds.path.rglob("*") if f.is_file()),
-        "episode_length": {
-            "mean": float(ds.episode_lengths.mean()),
-            "min": int(ds.episode_lengths.min()),
-            "max": int(ds.episode_lengths.max()),
-        },
-        "terminated": terminated,
-        "truncated": ds.num_episodes - terminated,
+        **_sizes(ds),
         "returns": {
             **return_stats(returns.tolist()),
             # Normal-approximation 95% interval of the mean (sample std).
@@ -172,8 +179,6 @@ def dataset_info(ds: Dataset) -> dict[str, Any]:
     meta = ds.meta
     label_action, changes, firsts = _counts(ds)
     actions = label_action.sum(axis=0)
-    size = sum(f.stat().st_size for f in ds.path.rglob("*") if f.is_file())
-    terminated = sum(1 for s in ds.shards for e in s.episode_rows if e[4])
     declared = meta["behavior"].get("transitions")
     test_steps = int(ds.episode_lengths[ds.test_episodes].sum())
     return {
@@ -187,17 +192,7 @@ def dataset_info(ds: Dataset) -> dict[str, Any]:
         },
         "seed": meta["recording"]["seed"],
         "versions": meta["versions"],
-        "steps": ds.num_steps,
-        "episodes": ds.num_episodes,
-        "shards": len(ds.shards),
-        "bytes": size,
-        "episode_length": {
-            "mean": float(ds.episode_lengths.mean()),
-            "min": int(ds.episode_lengths.min()),
-            "max": int(ds.episode_lengths.max()),
-        },
-        "terminated": terminated,
-        "truncated": ds.num_episodes - terminated,
+        **_sizes(ds),
         "returns": return_stats(ds.episode_returns.tolist()),
         "actions": {name: int(n) for name, n in zip(ds.action_names, actions, strict=True)},
         "labels": {
