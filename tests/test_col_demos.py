@@ -590,3 +590,32 @@ def test_human_needs_a_task_with_keys(headless, tmp_path):
             "Pendulum-v1", tmp_path / "p", episodes=1, demonstrator="human", fps=0, progress=False
         )
     assert "no keyboard controls" in one_line(exc)
+
+
+@pytest.mark.parametrize("driver", [None, "no-such-driver"])
+def test_human_needs_a_display(driver, monkeypatch, tmp_path):
+    for var in ("DISPLAY", "WAYLAND_DISPLAY", "SDL_VIDEODRIVER"):
+        monkeypatch.delenv(var, raising=False)
+    if driver:
+        monkeypatch.setenv("SDL_VIDEODRIVER", driver)
+    with pytest.raises(OpforError) as exc:
+        record_demonstrations("lunar-dense", tmp_path / "h", episodes=1, demonstrator="human", progress=False)
+    assert "needs a window" in one_line(exc)
+    assert not (tmp_path / "h").exists()
+
+
+def test_interveners_by_name(headless):
+    from opfor.col.intervention import KeyboardIntervener, make_intervener
+
+    lander = make_task_env("lunar-dense", render_mode="rgb_array")
+    tilt = make_intervener("lander-tilt:0.2", lander)
+    assert (
+        isinstance(tilt, ScriptedIntervener)
+        and tilt.act(np.full(8, 0.3, np.float32), np.zeros(2)) is not None
+    )
+    assert isinstance(make_intervener("keyboard", lander, fps=0), KeyboardIntervener)
+    for bad, message in (("keybord", "did you mean 'keyboard'"), ("lander-tilt:x", "radians above 0")):
+        with pytest.raises(OpforError, match=message):
+            make_intervener(bad, lander)
+    with pytest.raises(OpforError, match="flies LunarLander"):
+        make_intervener("lander-tilt", make_task_env("killbox-continuous"))

@@ -270,7 +270,17 @@ class KeyboardWindow:
         if self.fps < 0:
             raise OpforError(f"--fps must be >= 0, got {fps}")
         self.title = title
-        pygame.display.init()
+        try:
+            pygame.display.init()
+        except pygame.error as exc:
+            raise OpforError(f"the keyboard needs a window, and pygame cannot open one: {exc}") from None
+        # With no display SDL falls back to drawing off screen: a window nobody could see.
+        if pygame.display.get_driver() in ("offscreen", "dummy") and not os.environ.get("SDL_VIDEODRIVER"):
+            pygame.display.quit()
+            raise OpforError(
+                "the keyboard needs a window, and this session has no display to open one on",
+                hint="run it in a desktop session (or over ssh -X)",
+            )
         self.screen = None
         self.clock = pygame.time.Clock()
         self.held: set[int] = set()

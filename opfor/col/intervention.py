@@ -115,3 +115,31 @@ class KeyboardIntervener:
     def close(self) -> None:
         """Close the window."""
         self.window.close()
+
+
+INTERVENERS = ("keyboard", "lander-tilt")
+
+
+def make_intervener(spec: str, env: gym.Env, *, fps: float | None = None) -> Intervener:
+    """The intervener a user names: ``keyboard`` (the env made with ``render_mode="rgb_array"``),
+    or ``lander-tilt`` / ``lander-tilt:THRESHOLD`` (the heuristic, past THRESHOLD radians, 0.4)."""
+    from opfor.col.demonstrators import is_continuous_lander
+    from opfor.errors import OpforError, did_you_mean
+
+    name, _, arg = spec.partition(":")
+    if name == "keyboard" and not arg:
+        return KeyboardIntervener(env, fps)
+    if name == "lander-tilt":
+        if not is_continuous_lander(env):
+            raise OpforError("the lander-tilt intervener flies LunarLander; this task is not it")
+        try:
+            threshold = float(arg) if arg else 0.4
+        except ValueError:
+            threshold = -1.0
+        if not threshold > 0:
+            raise OpforError(f"lander-tilt:THRESHOLD takes a tilt in radians above 0, got '{arg}'")
+        return ScriptedIntervener.lander_tilt(threshold)
+    raise OpforError(
+        f"unknown intervener '{spec}'{did_you_mean(name, INTERVENERS)}; use keyboard, lander-tilt "
+        "or lander-tilt:THRESHOLD"
+    )
