@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from numba import njit
 from torch.nn import functional as F
 
@@ -281,9 +282,9 @@ def accuracy_report(
 
 def check_dataset(dataset: Dataset, arena: ArenaConfig | None = None) -> None:
     """Refuse a dataset whose spaces do not fit its arena, or that was recorded in another arena."""
-    if dataset.kind != "recording":
+    if not isinstance(dataset.action_space, spaces.Discrete):
         raise OpforError(
-            f"{dataset.path}: holds {dataset.kind} with continuous actions, not a recording of a behavior",
+            f"{dataset.path}: holds demonstrations with continuous actions, not a recording of a behavior",
             hint="clone a dataset of `opfor record`; `opfor col train --demos DIR` trains on demonstrations",
         )
     obs = dataset.observation_space
