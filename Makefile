@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-fast lint format bench clean
+.PHONY: setup system-deps demo test test-fast lint format bench clean
 
 setup: $(STAMP)
 
@@ -35,7 +35,14 @@ demo: $(STAMP)
 	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/mlp-fs-ppo --episodes 1 --out $(DEMO)/compare.rrd
 	@echo "demo done: open $(DEMO)/report/report.html, and $(BIN)/rerun $(DEMO)/compare.rrd"
 
-test: $(STAMP)
+# Graphviz draws `opfor show --format svg|png` (Debian's package): installed here when we are root
+# (CI is), else a note; its tests skip without it.
+system-deps:
+	@command -v dot >/dev/null 2>&1 || { [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1 \
+		&& apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq graphviz >/dev/null; } \
+		|| echo "note: install graphviz (apt-get install graphviz) for opfor show --format svg|png"
+
+test: $(STAMP) system-deps
 	$(BIN)/ruff check .
 	$(BIN)/ruff format --check .
 	$(BIN)/python -m pytest -q -n 2

@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import os
 import re
+import shutil
+import subprocess
 import sys
+from collections import Counter
 from dataclasses import asdict
 from pathlib import Path
 
@@ -14,9 +18,10 @@ from rich.table import Table
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
 from opfor.behavior import Behavior, load_behavior
 from opfor.behavior.base import RULES_KIND
+from opfor.behavior.explain import stuck_warning
 from opfor.behavior.tree import check_library, is_library
 from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
-from opfor.evaluate import BehaviorAgent, EpisodeResult, rollout, summarize
+from opfor.evaluate import BehaviorAgent, EpisodeResult, explain_rollout, rollout, summarize
 from opfor.yamlio import load_yaml_file, read_text
 
 
@@ -32,11 +37,28 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--episodes", type=int, default=10, help="episodes to run (default 10)")
     p.add_argument("--seed", type=int, default=0, help="seed; episode k uses episode_seed(seed, k)")
     p.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    p.add_argument(
+        "--explain",
+        action="store_true",
+        help="per state (tree path): share of decisions and mean time in it; how often each transition fired",
+    )
+    p.add_argument(
+        "--trace",
+        type=int,
+        default=0,
+        metavar="N",
+        help="print the first N decisions: the state, what fired, the conditions and the percepts they read",
+    )
     p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser("show", help="print a behavior as a mermaid or graphviz diagram")
+    p = sub.add_parser(
+        "show", help="draw a behavior: mermaid or graphviz text, or an SVG or PNG picture (graphviz's dot)"
+    )
     p.add_argument("behavior", metavar="BEHAVIOR")
-    p.add_argument("--format", choices=("mermaid", "dot"), default="mermaid")
+    p.add_argument("--format", choices=FORMATS, default="mermaid", help="mermaid (default), dot, svg or png")
+    p.add_argument(
+        "--out", metavar="FILE", help="write the diagram to FILE (needed for png) instead of stdout"
+    )
     p.add_argument(
         "--labels", action="store_true", help="list the behavior's labels, each as a retention rule names it"
     )
@@ -142,19 +164,91 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Roll a behavior out and print per-episode stats and their summary."""
     check_episodes(args.episodes)
     check_seed(args.seed)
+    check_at_least(args.trace, "--trace", 0)
     behavior = load_checked_behavior(args.behavior)
-    results = rollout(BehaviorAgent(behavior), arena_from_args(args), args.episodes, args.seed)
-    print_results(results, f"{behavior.name} ({args.behavior})", as_json=args.json)
+    arena = arena_from_args(args)
+    title = f"{behavior.name} ({args.behavior})"
+    if not (args.explain or args.trace):
+        counts: Counter[int] = Counter()
+
+        def count(env, obs, action, reward) -> None:
+            counts[behavior.label_index] += 1
+
+        results = rollout(BehaviorAgent(behavior), arena, args.episodes, args.seed, on_step=count)
+        warn_if_stuck(behavior, {behavior.labels[i]: n for i, n in counts.items()})
+        print_results(results, title, as_json=args.json)
+        return 0
+    run = explain_rollout(behavior, arena, args.episodes, args.seed, trace=args.trace)
+    warn_if_stuck(behavior, run.tally.decisions)
+    actions = behavior.vocabulary.actions
+    extra: dict = {}
+    if args.explain:
+        extra["explain"] = run.tally.to_json()
+    if args.trace:
+        extra["trace"] = [{"episode": ep, **d.to_json(actions)} for ep, d in run.trace]
+    print_results(run.results, title, as_json=args.json, extra=extra)
+    if not args.json:
+        console = Console(width=None if sys.stdout.isatty() else 120)
+        if args.explain:
+            print_explanation(console, run.tally.to_json(), behavior.kind)
+        for ep, d in run.trace:
+            print(f"episode {ep} step {d.step}: {d.why(actions)}")
     return 0
 
 
-def print_results(results: list[EpisodeResult], title: str, as_json: bool = False) -> None:
-    """The per-episode table and the summary (or the same as JSON) shared by run and eval."""
+def warn_if_stuck(behavior: Behavior, counts) -> None:
+    """Print the warning of a run that sat on ``(default)`` or one state for nearly all decisions."""
+    if (w := stuck_warning(behavior, counts)) is not None:
+        print(w, file=sys.stderr)
+
+
+def print_explanation(console: Console, explain: dict, kind: str) -> None:
+    """The tables of ``opfor run --explain``: per label, then per transition (a tree's path switches)."""
+    t = Table(title=f"where the decisions went ({explain['decisions']:,} decisions)")
+    for col in ("state" if kind == "state_machine" else "path", "decisions", "share", "visits", "mean visit"):
+        t.add_column(col, justify="left" if col in ("state", "path") else "right")
+    for row in explain["labels"]:
+        mean = "-" if row["mean_visit"] is None else f"{row['mean_visit']:.1f}"
+        style = "red" if row["decisions"] == 0 else None
+        t.add_row(
+            row["label"],
+            f"{row['decisions']:,}",
+            f"{row['share']:.1%}",
+            f"{row['visits']:,}",
+            mean,
+            style=style,
+        )
+    console.print(t)
+    t = Table(title="transitions fired" if kind == "state_machine" else "switches from one path to another")
+    columns = ("from", "to", "when (line)", "fired") if kind == "state_machine" else ("from", "to", "times")
+    for col in columns:
+        t.add_column(col, justify="right" if col in ("fired", "times") else "left")
+    for row in explain["transitions"]:
+        when = [f"{row['when']} ({row['line']})"] if kind == "state_machine" else []
+        t.add_row(row["from"], row["to"], *when, f"{row['count']:,}")
+    console.print(t)
+    if kind != "state_machine":
+        t = Table(title="conditions")
+        for col in ("condition (line)", "what", "checked", "held"):
+            t.add_column(col, justify="right" if col in ("checked", "held") else "left")
+        for row in explain["conditions"]:
+            share = row["held"] / row["checked"] if row["checked"] else 0.0
+            t.add_row(f"{row['when']} ({row['line']})", row["what"], f"{row['checked']:,}", f"{share:.1%}")
+        console.print(t)
+
+
+def print_results(
+    results: list[EpisodeResult], title: str, as_json: bool = False, extra: dict | None = None
+) -> None:
+    """The per-episode table and the summary (or the same as JSON, with ``extra`` keys) shared by
+    run and eval."""
     summary = summarize(results)
     if as_json:
         from opfor.cli import print_json
 
-        print_json({"source": title, "episodes": [asdict(r) for r in results], "summary": summary})
+        print_json(
+            {"source": title, "episodes": [asdict(r) for r in results], "summary": summary, **(extra or {})}
+        )
         return
     table = Table(title=title)
     for col in (
@@ -201,16 +295,64 @@ def print_results(results: list[EpisodeResult], title: str, as_json: bool = Fals
     )
 
 
+FORMATS = ("mermaid", "dot", "svg", "png")
+
+
 def cmd_show(args: argparse.Namespace) -> int:
-    """Print the behavior's diagram (or, with ``--labels``, its labels as rules name them)."""
+    """Print or write the behavior's diagram (or, with ``--labels``, its labels as rules name them)."""
+    if args.format == "png" and not args.out and sys.stdout.isatty():
+        raise OpforError("--format png writes a picture: give --out FILE.png (or redirect stdout)")
+    if args.out and Path(args.out).is_dir():
+        raise OpforError(Diagnostic(Location(args.out), "--out names a directory; give a file"))
     behavior = load_checked_behavior(args.behavior)
     if args.labels:
         width = max(len(label) for label in behavior.labels)
         for label in behavior.labels:
             print(f"{label:<{width}}  label == {rule_name(label)}")
         return 0
-    print(behavior.diagram(args.format))
+    data = diagram_bytes(behavior, args.format)
+    if args.out:
+        write_atomic(Path(args.out), data)
+        print(f"wrote {args.out}", file=sys.stderr)
+    else:
+        sys.stdout.buffer.write(data)
+        sys.stdout.flush()
     return 0
+
+
+def diagram_bytes(behavior: Behavior, fmt: str) -> bytes:
+    """The behavior's diagram in ``fmt``: mermaid or dot text, or an SVG or PNG that graphviz draws."""
+    if fmt in ("mermaid", "dot"):
+        return (behavior.diagram(fmt) + "\n").encode()
+    return render_dot(behavior.diagram("dot"), fmt)
+
+
+def render_dot(dot: str, fmt: str) -> bytes:
+    """Run graphviz's ``dot`` on a digraph; an OpforError saying how to install it when it is missing."""
+    exe = shutil.which("dot")
+    if exe is None:
+        raise OpforError(
+            f"--format {fmt} draws with graphviz's 'dot', which is not installed here",
+            hint="apt-get install graphviz (Debian, Ubuntu), brew install graphviz (macOS); "
+            "or use --format dot / mermaid and draw it elsewhere",
+        )
+    try:
+        done = subprocess.run([exe, f"-T{fmt}"], input=dot.encode(), capture_output=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        raise OpforError(f"graphviz took more than 120 s to draw the {fmt}") from None
+    if done.returncode != 0:
+        raise OpforError(
+            f"graphviz could not draw the diagram: {done.stderr.decode(errors='replace').strip()}"
+        )
+    return done.stdout
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write through a temporary file and a rename, so no reader sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data)
+    os.replace(tmp, path)
 
 
 def rule_name(label: str) -> str:

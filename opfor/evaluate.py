@@ -16,6 +16,7 @@ import numpy as np
 
 from opfor.arena import ArenaConfig, KillBoxEnv, episode_seed
 from opfor.behavior import Behavior
+from opfor.behavior.explain import Decision, Explainer, Tally
 
 
 class Agent(Protocol):
@@ -85,6 +86,42 @@ def rollout(
                 break
         results.append(EpisodeResult(episode=k, seed=s, **info["episode_stats"]))
     return results
+
+
+@dataclass
+class ExplainedRun:
+    """A behavior's rollout with every decision explained (``opfor run --explain / --trace``)."""
+
+    results: list[EpisodeResult]
+    tally: Tally  # per label and transition, over every decision
+    trace: list[tuple[int, Decision]]  # (episode, decision) of the first decisions asked for
+
+
+def explain_rollout(
+    behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int = 0, trace: int = 0
+) -> ExplainedRun:
+    """Roll ``behavior`` out as :func:`rollout` does (the same episodes), explaining each decision;
+    the first ``trace`` decisions are kept whole."""
+    explainer = Explainer(behavior)
+    tally = Tally(explainer.labels)
+    kept: list[tuple[int, Decision]] = []
+    episode = -1
+
+    class _Explained:
+        def reset(self) -> None:
+            nonlocal episode
+            episode += 1
+            explainer.reset()
+            tally.start_episode()
+
+        def act(self, obs: np.ndarray, percepts: list[float]) -> int:
+            action = explainer.act(percepts)
+            tally.add(explainer.last)
+            if len(kept) < trace:
+                kept.append((episode, explainer.last))
+            return action
+
+    return ExplainedRun(rollout(_Explained(), arena, episodes, seed), tally, kept)
 
 
 def summarize(results: list[EpisodeResult]) -> dict[str, float]:

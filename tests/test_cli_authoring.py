@@ -79,7 +79,8 @@ def test_show(fmt, capsys):
     assert main(["show", FSM, "--format", fmt]) == 0
     out = capsys.readouterr().out
     assert ("stateDiagram-v2" in out) if fmt == "mermaid" else out.startswith('digraph "killbox"')
-    assert "back_off" in out and "time_in_state >= 3" in out
+    escaped = "time_in_state #gt;= 3" if fmt == "mermaid" else "time_in_state >= 3"
+    assert "back_off" in out and escaped in out
 
 
 def test_console_script_errors_have_no_traceback(tmp_path):

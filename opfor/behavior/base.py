@@ -104,6 +104,10 @@ class Behavior(ABC):
         """Where the behavior is now: a state name or a tree path."""
         return self.labels[self.label_index]
 
+    def label_location(self, index: int) -> Location | None:
+        """Where label ``index`` is written in the behavior's file (a state, a leaf), if known."""
+        return None
+
     @abstractmethod
     def diagram(self, fmt: str = "mermaid") -> str:
         """The behavior as a mermaid or graphviz-dot diagram."""
@@ -149,3 +153,14 @@ def read_include(
     except OpforError as exc:
         diags.extend(exc.diagnostics)
         return None
+
+
+def mermaid_text(text: str) -> str:
+    """Text for a mermaid label: ``<``, ``>``, ``&`` and ``"`` as entity codes, so a condition such
+    as ``ammo < 3`` is shown, not read as HTML or as the end of the label."""
+    return text.replace("&", "#amp;").replace('"', "#quot;").replace("<", "#lt;").replace(">", "#gt;")
+
+
+def dot_text(text: str) -> str:
+    """Text for a graphviz quoted string."""
+    return text.replace("\\", "\\\\").replace('"', '\\"')

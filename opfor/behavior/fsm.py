@@ -17,7 +17,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from opfor.behavior.base import RULES_KIND, Behavior, ConditionScope, Vocabulary, include_list, read_include
+from opfor.behavior.base import (
+    RULES_KIND,
+    Behavior,
+    ConditionScope,
+    Vocabulary,
+    dot_text,
+    include_list,
+    mermaid_text,
+    read_include,
+)
 from opfor.behavior.expr import Getter, compile_expr
 from opfor.errors import Diagnostics, Location, OpforError, did_you_mean
 from opfor.yamlio import YMap, YSeq
@@ -47,6 +56,7 @@ class State:
     on_enter: int | None
     transitions: tuple[Transition, ...]
     description: str
+    location: Location | None = None
 
 
 class StateMachine(Behavior):
@@ -116,6 +126,10 @@ class StateMachine(Behavior):
         """Index of the current state."""
         return self.state
 
+    def label_location(self, index: int) -> Location | None:
+        """Where state ``index`` is written."""
+        return self.states[index].location
+
     def diagram(self, fmt: str = "mermaid") -> str:
         """The machine as a mermaid stateDiagram or a graphviz digraph."""
         acts = self.vocabulary.actions
@@ -136,24 +150,28 @@ class StateMachine(Behavior):
                 "  __start [shape=point];",
                 f'  __start -> "{self.states[self.initial].name}";',
             ]
-            out += [f'  "{s.name}" [label="{s.name}\\n{node_text(s)}"];' for s in self.states]
+            out += [
+                f'  "{dot_text(s.name)}" [label="{dot_text(s.name)}\\n{dot_text(node_text(s))}"];'
+                for s in self.states
+            ]
             if any_edges:
                 out.append('  "any state" [shape=note];')
-            out += [f'  "{a}" -> "{b}" [label="{_dot_escape(w)}"];' for a, b, w in any_edges + edges]
+            out += [
+                f'  "{dot_text(a)}" -> "{dot_text(b)}" [label="{dot_text(w)}"];'
+                for a, b, w in any_edges + edges
+            ]
             return "\n".join([*out, "}"])
         if fmt != "mermaid":
             raise OpforError(f"unknown diagram format '{fmt}'; use mermaid or dot")
         ids = {s.name: f"s{i}" for i, s in enumerate(self.states)} | {"any state": "any_state"}
         out = ["stateDiagram-v2", f"    [*] --> {ids[self.states[self.initial].name]}"]
-        out += [f'    state "{s.name}: {node_text(s)}" as {ids[s.name]}' for s in self.states]
+        out += [
+            f'    state "{mermaid_text(f"{s.name}: {node_text(s)}")}" as {ids[s.name]}' for s in self.states
+        ]
         if any_edges:
             out.append('    state "any state" as any_state')
-        out += [f"    {ids[a]} --> {ids[b]} : {w}" for a, b, w in any_edges + edges]
+        out += [f"    {ids[a]} --> {ids[b]} : {mermaid_text(w)}" for a, b, w in any_edges + edges]
         return "\n".join(out)
-
-
-def _dot_escape(text: str) -> str:
-    return text.replace("\\", "\\\\").replace('"', '\\"')
 
 
 def _check_keys(node: YMap, allowed: tuple[str, ...], what: str, diags: Diagnostics) -> None:
@@ -255,7 +273,16 @@ def build_state_machine(
         transitions = _parse_transitions(
             snode.get("transitions"), snode.value_loc("transitions"), where, names, scope, diags
         )
-        states.append(State(str(sname), action, on_enter, transitions, str(snode.get("description", ""))))
+        states.append(
+            State(
+                str(sname),
+                action,
+                on_enter,
+                transitions,
+                str(snode.get("description", "")),
+                states_node.key_loc(sname),
+            )
+        )
     from_any = _parse_transitions(
         node.get("from_any"), node.value_loc("from_any"), "from_any", names, scope, diags
     )

@@ -22,6 +22,7 @@ class Pane:
     title: str
     has_labels: bool
     has_action_probs: bool
+    explains: bool = False  # logs behavior/why and percepts
 
 
 # The view's origin already names the source; the entity path column would repeat it on every row.
@@ -56,11 +57,17 @@ def _series(name: str, panes: Sequence[Pane], key: str) -> rrb.TimeSeriesView:
 
 def _plots(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
     """The return/reward/rounds tabs, the state lanes and (for policies) the action distribution."""
+    percepts = [
+        rrb.TimeSeriesView(name=f"{p.title}: percepts", origin=f"{p.prefix}/percepts")
+        for p in panes
+        if p.explains
+    ]
     plots: list[rrb.View | rrb.Container] = [
         rrb.Tabs(
             _series("return", panes, "return"),
             _series("reward", panes, "reward"),
             _series("rounds in the magazine", panes, "ammo"),
+            *percepts,
         ),
         rrb.StateTimelineView(
             name="state and action" if any(p.has_labels for p in panes) else "action",
@@ -86,11 +93,16 @@ def _plots(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
     return plots
 
 
-def _logs(panes: Sequence[Pane]) -> list[rrb.TextLogView]:
-    return [
-        rrb.TextLogView(name=f"{p.title}: events", origin=f"{p.prefix}/events", columns=_LOG_COLUMNS)
-        for p in panes
-    ]
+def _logs(panes: Sequence[Pane]) -> list[rrb.View | rrb.Container]:
+    def log(p: Pane) -> rrb.View | rrb.Container:
+        events = rrb.TextLogView(name=f"{p.title}: events", origin=f"{p.prefix}/events", columns=_LOG_COLUMNS)
+        if not p.explains:
+            return events
+        # Scrubbing the timeline scrolls this log to the decision under the cursor: why it was made.
+        why = rrb.TextLogView(name=f"{p.title}: why", origin=f"{p.prefix}/behavior/why", columns=_LOG_COLUMNS)
+        return rrb.Tabs(why, events)
+
+    return [log(p) for p in panes]
 
 
 def make_blueprint(panes: Sequence[Pane], arena: ArenaConfig) -> rrb.Blueprint:

@@ -21,6 +21,10 @@ where the episode ended. Entities under the prefix ``P`` (``/a`` or ``/b``):
 ``P/events``                              text log: kills, friendly kills, misses, dry fires, wall hits,
                                           reloads, episode starts and ends
 ``P/behavior/state``, ``action``          state timelines of the behavior's label and of the action
+``P/behavior/why``                        text log, one line per decision of an authored behavior: the
+                                          transition or tree path that fired, the conditions checked
+                                          and the percept values they read (INFO when the state changed)
+``P/percepts``                            every percept of the decision, one series each
 ``P/policy/action_probs``, ``probs``      a neural policy's action distribution (bar chart, series)
 ========================================  ============================================================
 """
@@ -33,7 +37,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 import rerun as rr
 
-from opfor.arena import ACTIONS, EVENT_NAMES, ArenaConfig, KillBoxEnv
+from opfor.arena import ACTIONS, EVENT_NAMES, PERCEPT_NAMES, ArenaConfig, KillBoxEnv
 from opfor.arena.killbox import (
     EVENT_BAD_RELOAD,
     EVENT_DRY_FIRE,
@@ -114,6 +118,8 @@ class ArenaLogger:
         labels: Sequence[str] = (),
         label: Callable[[], str | None] | None = None,
         action_probs: Callable[[], np.ndarray | None] | None = None,
+        why: Callable[[], tuple[str, bool] | None] | None = None,
+        percepts: Callable[[], Sequence[float] | None] | None = None,
     ):
         self.rec = rec
         self.arena = arena
@@ -123,6 +129,8 @@ class ArenaLogger:
         self.labels = tuple(labels)
         self._label = label
         self._probs = action_probs
+        self._why = why
+        self._percepts = percepts
         self._offsets = ray_offsets(arena.sensor.rays, arena.sensor.fov)
         self._stride = frame_stride(arena)
         self._slot: int | None = None
@@ -215,6 +223,8 @@ class ArenaLogger:
                 entity=rr.SeriesLines(names=list(ACTIONS), colors=list(ACTION_COLORS)),
                 static=True,
             )
+        if self._percepts is not None:
+            self._log("percepts", entity=rr.SeriesLines(names=list(PERCEPT_NAMES)), static=True)
 
     # -- an episode --------------------------------------------------------------------------------
     def start_episode(self, env: KillBoxEnv, obs: np.ndarray, slot: int, episode: int, seed: int) -> None:
@@ -266,6 +276,12 @@ class ArenaLogger:
             probs = np.asarray(probs, dtype=np.float64)
             self._log("policy", "action_probs", entity=rr.BarChart(probs, color=self.color))
             self._log("policy", "probs", entity=rr.Scalars(probs))
+        if self._why is not None and (why := self._why()) is not None:
+            text, changed = why
+            level = rr.TextLogLevel.INFO if changed else rr.TextLogLevel.DEBUG
+            self._log("behavior", "why", entity=rr.TextLog(f"step {t}: {text}", level=level))
+        if self._percepts is not None and (seen := self._percepts()) is not None:
+            self._log("percepts", entity=rr.Scalars(np.asarray(seen, dtype=np.float64)))
         self._log("plots", "reward", entity=rr.Scalars(float(reward)))
         self._log("plots", "return", entity=rr.Scalars(self._return))
         self._log("plots", "ammo", entity=rr.Scalars(self._rounds(obs)))

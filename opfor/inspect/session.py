@@ -172,7 +172,7 @@ def inspect_sources(
     if len(titles) == 2 and titles[0] == titles[1]:
         titles = [f"{t} ({p})" for t, p in zip(titles, paths, strict=True)]
     panes = [
-        Pane(prefix, title, bool(s.labels), s.has_action_probs)
+        Pane(prefix, title, bool(s.labels), s.has_action_probs, s.explains)
         for prefix, title, s in zip(PREFIXES, titles, sources, strict=False)
     ]
     recording = _Recording(" vs ".join(titles), make_blueprint(panes, arena_cfg), out, spawn)
@@ -189,6 +189,8 @@ def inspect_sources(
                 labels=s.labels,
                 label=s.label if s.labels else None,
                 action_probs=s.action_probs if s.has_action_probs else None,
+                why=s.why if s.explains else None,
+                percepts=s.percepts if s.explains else None,
             )
             result.prefixes.append(pane.prefix)
             result.titles.append(pane.title)

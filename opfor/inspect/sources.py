@@ -16,8 +16,9 @@ import numpy as np
 
 from opfor.arena import ACTIONS, EVENT_NAMES, VOCABULARY, ArenaConfig, episode_seed
 from opfor.behavior import Behavior, load_behavior
+from opfor.behavior.explain import Explainer
 from opfor.errors import Diagnostic, Location, OpforError
-from opfor.evaluate import Agent, BehaviorAgent
+from opfor.evaluate import Agent
 
 
 class Source(ABC):
@@ -29,6 +30,7 @@ class Source(ABC):
     arena: ArenaConfig | None = None
     labels: tuple[str, ...] = ()
     has_action_probs = False
+    explains = False  # an authored behavior says why it decided, and what it saw
 
     @abstractmethod
     def agent_for(self, episode: int) -> Agent:
@@ -40,6 +42,14 @@ class Source(ABC):
 
     def action_probs(self) -> np.ndarray | None:
         """The action distribution of the last decision, or None."""
+        return None
+
+    def why(self) -> tuple[str, bool] | None:
+        """Why the last decision was made, in one line, and whether it changed state; or None."""
+        return None
+
+    def percepts(self) -> list[float] | None:
+        """The percept values the last decision was made from (``VOCABULARY.percepts`` order), or None."""
         return None
 
     def recorded_seed(self) -> int | None:
@@ -56,16 +66,18 @@ class Source(ABC):
 
 
 class BehaviorSource(Source):
-    """An authored behavior file (state machine or behavior tree)."""
+    """An authored behavior file (state machine or behavior tree), explaining each decision."""
 
     kind = "behavior"
+    explains = True
 
     def __init__(self, behavior: Behavior, path: Path):
-        self.behavior = behavior
+        self.explainer = Explainer(behavior)
+        self.behavior = self.explainer.behavior
         self.path = path
         self.name = behavior.name
         self.labels = tuple(behavior.labels)
-        self._agent = BehaviorAgent(behavior)
+        self._agent = _ExplainedAgent(self.explainer)
 
     def agent_for(self, episode: int) -> Agent:
         """The behavior, reset by the loop at every episode."""
@@ -74,6 +86,29 @@ class BehaviorSource(Source):
     def label(self) -> str | None:
         """The behavior's current state or tree path."""
         return self.behavior.label
+
+    def why(self) -> tuple[str, bool] | None:
+        """The last decision's fired transition or tree path, the conditions and what they read."""
+        d = self.explainer.last
+        if d is None:
+            return None
+        return d.why(ACTIONS), d.fired is not None or d.label != d.before
+
+    def percepts(self) -> list[float] | None:
+        """What the last decision saw."""
+        d = self.explainer.last
+        return None if d is None else [d.values[name] for name in VOCABULARY.percepts]
+
+
+class _ExplainedAgent:
+    def __init__(self, explainer: Explainer):
+        self.explainer = explainer
+
+    def reset(self) -> None:
+        self.explainer.reset()
+
+    def act(self, obs: np.ndarray, percepts: list[float]) -> int:
+        return self.explainer.act(percepts)
 
 
 class PolicySource(Source):

@@ -11,9 +11,9 @@ from __future__ import annotations
 import hashlib
 from collections.abc import Iterator
 
-from opfor.behavior.base import Behavior, Vocabulary
+from opfor.behavior.base import Behavior, Vocabulary, dot_text, mermaid_text
 from opfor.behavior.tree import nodes as n
-from opfor.errors import OpforError
+from opfor.errors import Location, OpforError
 
 DEFAULT_LABEL = "(default)"
 
@@ -40,12 +40,14 @@ class BehaviorTree(Behavior):
         retention: object = None,
         sources: dict[str, str] | None = None,
         rule_files: tuple[tuple[str, str], ...] = (),
+        default_location: Location | None = None,
     ):
         self.name, self.source, self.text, self.vocabulary = name, source, text, vocabulary
         self.root, self.leaves, self.default_action = root, leaves, default_action
         self.description, self.retention_spec = description, retention
         self.sources = sources or {source: text}
         self.rule_files = rule_files
+        self.default_location = default_location
         self.blackboard_names = tuple(blackboard)
         self.labels = (*(leaf.path for leaf in leaves), DEFAULT_LABEL)
         self._initial = list(blackboard.values())
@@ -109,6 +111,10 @@ class BehaviorTree(Behavior):
         """Index of the path of the leaf that acted at the last decision (or of ``(default)``)."""
         return self._label
 
+    def label_location(self, index: int) -> Location | None:
+        """Where the leaf of label ``index`` is written (``(default)``: the ``default_action:``)."""
+        return self.leaves[index].location if index < len(self.leaves) else self.default_location
+
     @property
     def tick_count(self) -> int:
         """Decisions taken since the last reset."""
@@ -155,13 +161,13 @@ class BehaviorTree(Behavior):
                 "action": "box",
                 "set": "note",
             }
-            out = [f'digraph "{_dot(self.name)}" {{', "  ordering=out;", '  node [fontname="Helvetica"];']
+            out = [f'digraph "{dot_text(self.name)}" {{', "  ordering=out;", '  node [fontname="Helvetica"];']
             for ident, node, lines in rows:
                 style = ', style="rounded,filled", fillcolor="#e8f0fe"' if isinstance(node, n.Action) else ""
-                label = "\\n".join(_dot(line) for line in lines)
+                label = "\\n".join(dot_text(line) for line in lines)
                 out.append(f'  {ident} [shape={shapes[_family(node)]}{style}, label="{label}"];')
             out += [f"  {a} -> {b};" for a, b in edges]
-            out.append(f'  default [shape=plaintext, label="{_dot(default)}"];')
+            out.append(f'  default [shape=plaintext, label="{dot_text(default)}"];')
             return "\n".join([*out, "}"])
         shapes_md = {
             "composite": ('["', '"]'),
@@ -173,9 +179,9 @@ class BehaviorTree(Behavior):
         out = ["flowchart TD"]
         for ident, node, lines in rows:
             left, right = shapes_md[_family(node)]
-            out.append(f"    {ident}{left}{'<br/>'.join(_mermaid(line) for line in lines)}{right}")
+            out.append(f"    {ident}{left}{'<br/>'.join(mermaid_text(line) for line in lines)}{right}")
         out += [f"    {a} --> {b}" for a, b in edges]
-        out.append(f'    default["{_mermaid(default)}"]')
+        out.append(f'    default["{mermaid_text(default)}"]')
         return "\n".join(out)
 
 
@@ -187,11 +193,3 @@ def _family(node: n.Node) -> str:
     if isinstance(node, n.Condition):
         return "condition"
     return "action" if isinstance(node, n.Action) else "set"
-
-
-def _dot(text: str) -> str:
-    return text.replace("\\", "\\\\").replace('"', '\\"')
-
-
-def _mermaid(text: str) -> str:
-    return text.replace("&", "#amp;").replace('"', "#quot;").replace("<", "#lt;").replace(">", "#gt;")

@@ -762,6 +762,7 @@ class TreeBuilder:
             retention=node.get("retention"),
             sources={u.path: u.text for u in self.units},
             rule_files=tuple(self.rule_files),
+            default_location=node.value_loc("default_action"),
         )
 
 
