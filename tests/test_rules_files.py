@@ -186,3 +186,26 @@ def test_the_references_range_column_is_the_configs():
             rf"\| `{re.escape(key)}` \| \w+ \| `[^`]*` \| {re.escape(shown(lo))} – {re.escape(shown(hi))} \|",
             text,
         ), key
+
+
+def test_refine_rules_option_lets_retain_name_a_rules_files_rules(tmp_path):
+    from opfor.cli import build_parser
+    from opfor.refinement.cli import config_from_args
+    from opfor.refinement.plan import _requirements
+
+    rules = tmp_path / "habits.yaml"
+    rules.write_text(RULES.replace("reload-on-forward", "reload-first"))
+    argv = [
+        "refine",
+        "RUN",
+        "--out",
+        str(tmp_path / "out"),
+        "--rules",
+        str(rules),
+        "--retain",
+        "engage-fires>=0.9",
+    ]
+    cfg = config_from_args(build_parser("refine").parse_args(argv))
+    assert cfg.retain.rules_files == [str(rules)]
+    wanted = _requirements(load_behavior(FSM, VOCABULARY), cfg)
+    assert [(r.name, r.threshold) for r in wanted] == [("engage-fires", 0.9)]

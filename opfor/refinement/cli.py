@@ -57,6 +57,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--stochastic-eval", "eval.deterministic"),
     ("--retain", "retain.rules"),
     ("--behavior", "retain.behavior"),
+    ("--rules", "retain.rules_files"),
     ("--retain-boost", "retain.boost"),
     ("--retain-penalty", "retain.penalty"),
     ("--from-scratch", "from_scratch"),
@@ -75,6 +76,7 @@ METAVARS = {
     "--dataset": "DIR",
     "--bc-action": "ACTION",
     "--behavior": "FILE",
+    "--rules": "FILE",
     "--policy": "KIND",
     "--arena": "FILE",
 }

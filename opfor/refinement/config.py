@@ -95,6 +95,7 @@ class RetainConfig:
 
     rules: list[str] = field([], "requirements RULE>=X on the behavior's retention: rules")
     behavior: str = field("", "behavior file whose rules are checked; empty: the dataset's behavior")
+    rules_files: list[str] = field([], "rules files (kind: retention) whose rules --retain may name too")
     boost: float = field(
         0.0, "BC strength used while the last evaluation failed a requirement; 0: no boost", min=0.0
     )

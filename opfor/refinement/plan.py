@@ -116,4 +116,5 @@ def _requirements(behavior: Behavior, cfg: RefineConfig) -> list:
     from opfor.retention import apply_thresholds, load_rules, parse_retain
 
     wanted = dict(parse_retain(text) for text in cfg.retain.rules)
-    return [r for r in apply_thresholds(load_rules(behavior), wanted) if r.name in wanted]
+    rules = load_rules(behavior, cfg.retain.rules_files)
+    return [r for r in apply_thresholds(rules, wanted) if r.name in wanted]
