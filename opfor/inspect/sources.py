@@ -18,7 +18,7 @@ from opfor.arena import ACTIONS, EVENT_NAMES, VOCABULARY, ArenaConfig, episode_s
 from opfor.behavior import Behavior, load_behavior
 from opfor.behavior.explain import Explainer
 from opfor.errors import Diagnostic, Location, OpforError
-from opfor.evaluate import Agent
+from opfor.evaluate import Agent, BehaviorAgent
 
 
 class Source(ABC):
@@ -77,7 +77,7 @@ class BehaviorSource(Source):
         self.path = path
         self.name = behavior.name
         self.labels = tuple(behavior.labels)
-        self._agent = _ExplainedAgent(self.explainer)
+        self._agent = BehaviorAgent(self.explainer)  # an Explainer acts as its behavior does
 
     def agent_for(self, episode: int) -> Agent:
         """The behavior, reset by the loop at every episode."""
@@ -98,17 +98,6 @@ class BehaviorSource(Source):
         """What the last decision saw."""
         d = self.explainer.last
         return None if d is None else [d.values[name] for name in VOCABULARY.percepts]
-
-
-class _ExplainedAgent:
-    def __init__(self, explainer: Explainer):
-        self.explainer = explainer
-
-    def reset(self) -> None:
-        self.explainer.reset()
-
-    def act(self, obs: np.ndarray, percepts: list[float]) -> int:
-        return self.explainer.act(percepts)
 
 
 class PolicySource(Source):

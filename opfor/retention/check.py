@@ -16,13 +16,13 @@ from pathlib import Path
 from typing import Any
 
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
-from opfor.behavior import BUILDERS, Behavior, load_behavior
-from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
+from opfor.behavior import Behavior, load_behavior
+from opfor.behavior.explain import fresh_copy
+from opfor.errors import Diagnostic, Location, OpforError
 from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, summarize
 from opfor.retention.measures import Agreement, Transitions, agreement, occupancy, transitions
 from opfor.retention.rules import Rule, RuleResult, apply_thresholds, evaluate_rules, load_rules
 from opfor.retention.trace import Trace, record_trace
-from opfor.yamlio import load_yaml_text
 
 
 @dataclass
@@ -86,17 +86,7 @@ def shadow_of(behavior: Behavior) -> Behavior:
     Built from the text the behavior was loaded from, not from its file: a designer saving an
     edit while a long refinement runs must not change (or stop) the checks at its evaluation points.
     """
-    diags = Diagnostics()
-    fresh = BUILDERS[behavior.kind](
-        load_yaml_text(behavior.text, behavior.source),
-        behavior.source,
-        behavior.text,
-        behavior.vocabulary,
-        diags,
-    )
-    diags.raise_if_errors()
-    assert fresh is not None
-    return fresh
+    return fresh_copy(behavior)
 
 
 def resolve_arena(arena: ArenaConfig | str | Path | None, *sources: Source) -> ArenaConfig:
