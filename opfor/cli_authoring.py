@@ -169,14 +169,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     arena = arena_from_args(args)
     title = f"{behavior.name} ({args.behavior})"
     if not (args.explain or args.trace):
-        counts: Counter[int] = Counter()
-
-        def count(env, obs, action, reward) -> None:
-            counts[behavior.label_index] += 1
-
-        results = rollout(BehaviorAgent(behavior), arena, args.episodes, args.seed, on_step=count)
-        warn_if_stuck(behavior, {behavior.labels[i]: n for i, n in counts.items()})
-        print_results(results, title, as_json=args.json)
+        print_results(rollout_behavior(behavior, arena, args.episodes, args.seed), title, as_json=args.json)
         return 0
     run = explain_rollout(behavior, arena, args.episodes, args.seed, trace=args.trace)
     warn_if_stuck(behavior, run.tally.decisions)
@@ -194,6 +187,18 @@ def cmd_run(args: argparse.Namespace) -> int:
         for ep, d in run.trace:
             print(f"episode {ep} step {d.step}: {d.why(actions)}")
     return 0
+
+
+def rollout_behavior(behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int) -> list[EpisodeResult]:
+    """Roll a behavior out (as :func:`opfor.evaluate.rollout`), warning if it sat on one label."""
+    counts: Counter[int] = Counter()
+
+    def count(env, obs, action, reward) -> None:
+        counts[behavior.label_index] += 1
+
+    results = rollout(BehaviorAgent(behavior), arena, episodes, seed, on_step=count)
+    warn_if_stuck(behavior, {behavior.labels[i]: n for i, n in counts.items()})
+    return results
 
 
 def warn_if_stuck(behavior: Behavior, counts) -> None:

@@ -6,6 +6,7 @@ import argparse
 import os
 import sys
 
+import numpy as np
 from rich.console import Console
 from rich.table import Table
 
@@ -15,6 +16,7 @@ from opfor.cli_authoring import (
     check_out_dir,
     check_seed,
     load_checked_behavior,
+    warn_if_stuck,
 )
 from opfor.cli_inspect import add_rerun_options, check_rerun_options, log_recording
 from opfor.data import dataset_info, export_minari, load_dataset, record_dataset, split_dataset
@@ -81,7 +83,7 @@ def cmd_record(args: argparse.Namespace) -> int:
     check_at_least(args.shard_episodes, "--shard-episodes", 1)
     if not 0 <= args.test_fraction < 1:
         raise OpforError(f"--test-fraction must be at least 0 and below 1, got {args.test_fraction}")
-    load_checked_behavior(args.behavior)  # prints the behavior's warnings before the bar starts
+    behavior = load_checked_behavior(args.behavior)  # prints the behavior's warnings before the bar starts
     out = record_dataset(
         args.behavior,
         args.out,
@@ -96,6 +98,8 @@ def cmd_record(args: argparse.Namespace) -> int:
         shard_episodes=args.shard_episodes,
     )
     ds = load_dataset(out, verify=False)
+    labels = np.bincount(ds.column("label"), minlength=len(behavior.labels))
+    warn_if_stuck(behavior, dict(zip(behavior.labels, labels.tolist(), strict=True)))
     m = ds.meta
     timing = m.get("timing", {})
     print(

@@ -21,9 +21,10 @@ from opfor.cli_authoring import (
     check_seed,
     load_checked_behavior,
     print_results,
+    rollout_behavior,
 )
 from opfor.errors import Diagnostic, Location, OpforError
-from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, rollout
+from opfor.evaluate import Agent, EpisodeResult, rollout
 from opfor.typedconfig import out_of_bounds
 
 # PolicyConfig fields that are not size options of the command line (named otherwise there).
@@ -180,8 +181,7 @@ def eval_source(
     else:
         behavior = load_checked_behavior(path)
         arena = load_arena(arena_path) if arena_path else ArenaConfig()
-        agent = BehaviorAgent(behavior)
-        title = f"{behavior.name} ({path})"
+        return rollout_behavior(behavior, arena, episodes, seed), f"{behavior.name} ({path})"
     return rollout(agent, arena, episodes, seed), title
 
 

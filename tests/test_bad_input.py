@@ -358,6 +358,7 @@ def test_record_with_a_negative_seed_leaves_no_dataset(tmp_path, capsys):
         (["retention", FSM, "--behavior", FSM, "--out", "{file}"], "--out must be a directory"),
         (["inspect", FSM, "--episodes", "0"], "--episodes must be at least 1"),
         (["dataset", "split", "nowhere", "--test-fraction", "-0.5"], "--test-fraction must be at least 0"),
+        (["refine", "nowhere", "--out", "o", "--seed", "-1"], "--seed must be at least 0, got -1"),
     ],
 )
 def test_arguments_are_checked_before_any_work(args, message, tmp_path, capsys, monkeypatch):

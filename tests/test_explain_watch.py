@@ -120,6 +120,12 @@ def test_run_warns_when_a_tree_sits_on_default_action(tmp_path, arena, capsys):
     assert f"{stuck}:3:3: warning: it stayed in 'wait' for 100.0% of its 120 decisions" in err
     code, _, err = run(["run", FSM, "--arena", arena, "--episodes", "2"], capsys)
     assert "warning" not in err
+    # eval of a behavior file and a recording say the same
+    code, _, err = run(["eval", lazy, "--arena", arena, "--episodes", "1"], capsys)
+    assert code == 0 and f"{lazy}:3:17: warning: no leaf acted at 100.0%" in err
+    args = ["record", lazy, "--arena", arena, "--out", tmp_path / "data", "--steps", "240", "--workers", "1"]
+    code, _, err = run([*args, "--no-progress"], capsys)
+    assert code == 0 and f"{lazy}:3:17: warning: no leaf acted at 100.0% of its 240 decisions" in err
 
 
 def test_run_refuses_a_negative_trace(capsys):

@@ -142,7 +142,10 @@ def test_retention_rules_option_checks_a_rules_file_beside_the_behaviors_own(tmp
     rules = tmp_path / "habits.yaml"
     rules.write_text(RULES.replace("reload-on-forward", "reload-first"))
     out = tmp_path / "report"
-    args = ["retention", ROOT / "behaviors" / "killbox_bt.yaml", "--behavior", FSM, "--episodes", "2"]
+    arena = tmp_path / "small.yaml"
+    arena.write_text("kind: arena\nsize: 40\nsoldiers: {count: 12}\nepisode_steps: 100\n")
+    args = ["retention", ROOT / "behaviors" / "killbox_bt.yaml", "--behavior", FSM, "--episodes", "1"]
+    args += ["--arena", arena]
     code, _, _ = run([*args, "--rules", rules, "--out", out], capsys)
     assert code == 0
     report = json.loads((out / "retention.json").read_text())

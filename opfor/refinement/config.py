@@ -83,9 +83,13 @@ class EvalConfig:
 
     every: int = field(20_000, "decisions between evaluation points (and checkpoints)", min=1)
     episodes: int = field(10, "episodes per evaluation point", min=1)
-    seed: int = field(1000, "seed of the evaluation points' episodes (the selection seeds)")
+    seed: int = field(
+        1000, "seed of the evaluation points' episodes (the selection seeds)", min=0, max=2**32 - 1
+    )
     final_episodes: int = field(50, "episodes of the final test of the chosen policy", min=1)
-    final_seed: int = field(0, "seed of the final test (0: the seeds of 'opfor run --seed 0')")
+    final_seed: int = field(
+        0, "seed of the final test (0: the seeds of 'opfor run --seed 0')", min=0, max=2**32 - 1
+    )
     deterministic: bool = field(True, "act with the most probable action; false: sample (seeded)")
 
 
@@ -112,7 +116,7 @@ class RefineConfig:
 
     steps: int = field(200_000, "decisions of PPO training (summed over arenas)", min=1)
     envs: int = field(8, "arenas stepped side by side (SB3 VecEnv)", min=1)
-    seed: int = field(0, "seeds the arenas, the sampling of actions and of BC batches")
+    seed: int = field(0, "seeds the arenas, the sampling of actions and of BC batches", min=0, max=2**32 - 1)
     subprocess: bool = field(False, "step the arenas in worker processes (SubprocVecEnv)")
     threads: int = field(
         1, "torch CPU threads (PPO's batches are small: more threads mostly wait); 0: torch's default", min=0
