@@ -16,13 +16,13 @@ from rich.console import Console
 from rich.table import Table
 
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
-from opfor.behavior import Behavior, load_behavior
+from opfor.behavior import Behavior, build_behavior, load_behavior
 from opfor.behavior.base import RULES_KIND
 from opfor.behavior.explain import stuck_warning
 from opfor.behavior.tree import check_library, is_library
 from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
 from opfor.evaluate import BehaviorAgent, EpisodeResult, explain_rollout, rollout, summarize
-from opfor.yamlio import load_yaml_file, read_text
+from opfor.yamlio import check_mapping, load_yaml_text, read_text
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -89,7 +89,8 @@ def validate_file(path: str) -> str:
     file); print its warnings; return what it is. OpforError with every problem found."""
     from opfor.retention.rules import check_rules_file, load_rules
 
-    node = load_yaml_file(path, "YAML file")
+    text = read_text(path, "YAML file")
+    node = check_mapping(load_yaml_text(text, path), path, "YAML file")
     kind = node.get("kind", "state_machine")
     if kind == "arena":
         load_arena(path)
@@ -99,12 +100,15 @@ def validate_file(path: str) -> str:
         return f"rules file, {_count(len(rules), 'rule')}"
     if kind == "behavior_tree" and is_library(node):
         diags = Diagnostics()
-        subtrees = check_library(node, path, read_text(path), VOCABULARY, diags)
+        subtrees = check_library(node, path, text, VOCABULARY, diags)
         diags.raise_if_errors()
         for w in diags.warnings:
             print(w, file=sys.stderr)
         return f"behavior tree library, {_count(subtrees, 'subtree')}: used through include:"
-    b = load_checked_behavior(path)
+    warnings: list[Diagnostic] = []
+    b = build_behavior(node, path, text, VOCABULARY, warnings)
+    for w in warnings:
+        print(w, file=sys.stderr)
     rules = load_rules(b)
     what = f"{b.kind.replace('_', ' ')} '{b.name}', {_count(len(b.labels), 'label')}"
     return f"{what}, {_count(len(rules), 'retention rule')}" if rules else what

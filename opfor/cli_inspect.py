@@ -42,13 +42,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Log the sources, print each one's episode table, and say where the recording went."""
-    from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
-
     check_seed(args.seed)
     check_episodes(args.episodes)
     check_at_least(args.episode, "--episode", 0)
     if args.out is not None and Path(args.out).suffix != ".rrd":
         raise OpforError(f"--out {args.out}: a rerun recording is written as an .rrd file")
+    from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
+
     warnings: list[Diagnostic] = []
     try:
         done = inspect_sources(

@@ -72,11 +72,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_retention(args: argparse.Namespace) -> int:
     """Build and write the report; print the rule table; return 0 or 3."""
-    from opfor.retention.report import build_report, write_report
-
     check_episodes(args.episodes)
     check_seed(args.seed)
     check_out_dir(args.out)
+    from opfor.retention.report import build_report, write_report
+
     thresholds = dict(parse_retain(text) for text in args.retain)
     behavior = load_checked_behavior(args.behavior)
     rules = apply_thresholds(load_rules(behavior, args.rules), thresholds)

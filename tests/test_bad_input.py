@@ -364,8 +364,7 @@ def test_record_with_a_negative_seed_leaves_no_dataset(tmp_path, capsys):
 def test_arguments_are_checked_before_any_work(args, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     existing = write(tmp_path, "keep me\n", "notes.txt")
-    for module in ("opfor.clone", "opfor.retention.report"):  # torch: importing is not the command's work
-        importlib.import_module(module)
+    importlib.import_module("opfor.clone")  # torch, which the parser of clone's options reads: not work
 
     start = time.perf_counter()
     code, _, err = run([a.replace("{file}", str(existing)) for a in args], capsys)

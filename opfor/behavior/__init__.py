@@ -33,7 +33,15 @@ def load_behavior(
     """
     path = str(path)
     text = read_text(path, "behavior file")
-    node = check_mapping(load_yaml_text(text, path), path, "behavior file")
+    return build_behavior(
+        check_mapping(load_yaml_text(text, path), path, "behavior file"), path, text, vocabulary, warnings
+    )
+
+
+def build_behavior(
+    node: YMap, path: str, text: str, vocabulary: Vocabulary, warnings: list[Diagnostic] | None = None
+) -> Behavior:
+    """:func:`load_behavior` for a file already read and parsed (``node``, from ``text``)."""
     diags = Diagnostics()
     kind = node.get("kind", "state_machine")
     builder = BUILDERS.get(kind) if isinstance(kind, str) else None
@@ -59,5 +67,6 @@ __all__ = [
     "ConditionScope",
     "StateMachine",
     "Vocabulary",
+    "build_behavior",
     "load_behavior",
 ]
