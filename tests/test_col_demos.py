@@ -277,10 +277,12 @@ def test_corrupt_shard(dense, tmp_path):
     assert "actions.npy" in one_line(exc) and "corrupt" in str(exc.value)
 
 
-def test_demonstrations_are_not_for_cloning(dense, tmp_path, capsys):
+def test_demonstrations_are_not_for_cloning_or_replay(dense, tmp_path, capsys):
     assert main(["clone", str(dense), "--policy", "mlp", "--out", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err
     assert f"{dense}: holds demonstrations with continuous actions" in err and "Traceback" not in err
+    assert main(["inspect", str(dense), "--episode", "0", "--out", str(tmp_path / "x.rrd")]) == 1
+    assert "the dataset's actions ('main engine', 'lateral engines') are not" in capsys.readouterr().err
 
 
 def test_scripted_demonstrator_only_flies_the_lander(tmp_path):

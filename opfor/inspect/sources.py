@@ -157,7 +157,7 @@ class DatasetSource(Source):
         self.path = path
         self.arena = self.dataset.arena
         self.labels = tuple(self.dataset.label_names)
-        behavior = self.dataset.meta.get("behavior", {}).get("name") or path.name
+        behavior = (self.dataset.meta.get("behavior") or {}).get("name") or path.name
         self.name = f"{path.name} (recorded {behavior})"
         if tuple(self.dataset.action_names) != ACTIONS:
             raise OpforError(
