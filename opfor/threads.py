@@ -39,8 +39,9 @@ def use_torch_threads(threads: int | None = None) -> int:
     return n
 
 
-def onnx_session(path: str, threads: int | None = None) -> Any:
-    """An onnxruntime CPU session of ``path`` on :func:`resolve_threads` threads, none spinning idle."""
+def onnx_session(model: str | bytes, threads: int | None = None) -> Any:
+    """An onnxruntime CPU session of ``model`` (a path, or the bytes of one) on :func:`resolve_threads`
+    threads, none spinning idle."""
     import onnxruntime as ort
 
     options = ort.SessionOptions()
@@ -49,4 +50,4 @@ def onnx_session(path: str, threads: int | None = None) -> Any:
     options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     # A pool thread that spins between runs takes a core from the game (or the other job).
     options.add_session_config_entry("session.intra_op.allow_spinning", "0")
-    return ort.InferenceSession(path, sess_options=options, providers=["CPUExecutionProvider"])
+    return ort.InferenceSession(model, sess_options=options, providers=["CPUExecutionProvider"])

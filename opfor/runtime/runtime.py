@@ -5,11 +5,17 @@ agent's observation into its ring and gather its window into the batch (one comp
 the graph once on the batch, read the actions. The session runs on one thread by default
 (:mod:`opfor.threads`): a game's frame has other work for the other cores, and small batches gain
 nothing from more.
+
+``int8=True`` runs the graph's first matrix product, most of an ``mlp-fs`` decision, in 8-bit
+integers, and checks every decision: one whose two likeliest actions are closer than
+``int8_margin`` (in log-probability) is decided again by the float graph, so the actions stay the
+float policy's wherever the int8 error (below 0.1 on the reference ``mlp-fs``) cannot reach.
 """
 
 from __future__ import annotations
 
 import json
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -30,7 +36,14 @@ class PolicyRuntime:
     :attr:`values` hold the action distributions and value estimates of that batch, row for row.
     """
 
-    def __init__(self, path: str | Path, max_agents: int = 256, threads: int | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        max_agents: int = 256,
+        threads: int | None = None,
+        int8: bool = False,
+        int8_margin: float = 0.25,
+    ):
         path = Path(path)
         if not path.is_file():
             raise OpforError(
@@ -60,6 +73,13 @@ class PolicyRuntime:
         self._free = list(range(max_agents - 1, -1, -1))
         self.probs = np.zeros((0, len(self.action_names)), np.float32)
         self.values = np.zeros(0, np.float32)
+        self.int8_margin = int8_margin
+        self.checked = 0
+        """How many decisions of the last ``act`` the float graph took again (``int8`` only)."""
+        self._int8 = None
+        if int8:
+            options = self.session.get_session_options()
+            self._int8 = onnx_session(_int8_first_layer(path), options.intra_op_num_threads)
 
     @property
     def max_agents(self) -> int:
@@ -116,7 +136,18 @@ class PolicyRuntime:
         if n > 1 and len(np.unique(ids)) != n:
             raise ValueError("an agent is listed twice in one act(); one decision per agent per call")
         windows = self.ring.push(ids, obs, self._batch)
-        actions, self.probs, self.values = self.session.run(None, {"window": windows})
+        if self._int8 is None:
+            actions, self.probs, self.values = self.session.run(None, {"window": windows})
+        else:
+            actions, self.probs, self.values = self._int8.run(None, {"window": windows})
+            top2 = np.partition(self.probs, -2, axis=1)[:, -2:]
+            with np.errstate(divide="ignore"):
+                close = np.flatnonzero(np.log(top2[:, 1]) - np.log(top2[:, 0]) < self.int8_margin)
+            self.checked = len(close)
+            if len(close):
+                again = self.session.run(None, {"window": windows[close]})
+                for out, fixed in zip((actions, self.probs, self.values), again, strict=True):
+                    out[close] = fixed
         if rng is None:
             return actions
         # Inverse-CDF sampling of each row's distribution, all rows at once.
@@ -127,3 +158,31 @@ class PolicyRuntime:
     def _check(self, agent: int) -> None:
         if not (0 <= agent < self.max_agents and self._active[agent]):
             raise ValueError(f"agent {agent} is not active")
+
+
+def _int8_first_layer(path: Path) -> bytes:
+    """The exported graph with its first matrix product in int8: weights per output channel, the
+    window in steps of 1/255 (its values lie in [0, 1] and every window holds both, so the scale is
+    the same whatever else is in the batch: an agent's decision does not depend on the others')."""
+    import logging
+
+    import onnx
+    from onnxruntime.quantization import QuantType, quantize_dynamic
+
+    model = onnx.load(str(path))
+    first = next(n for n in model.graph.node if n.op_type in ("Gemm", "MatMul"))
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "int8.onnx"
+        # The quantizer splits a Gemm into MatMul + Add and names the product NAME_MatMul.
+        names = [first.name, f"{first.name}_MatMul"]
+        logging.disable(logging.WARNING)  # the quantizer's advice to pre-process, on the root logger
+        try:
+            quantize_dynamic(
+                model, out, weight_type=QuantType.QInt8, per_channel=True, nodes_to_quantize=names
+            )
+        finally:
+            logging.disable(logging.NOTSET)
+        quantized = onnx.load(str(out))
+        if sum(n.op_type == "MatMulInteger" for n in quantized.graph.node) != 1:
+            raise OpforError(Diagnostic(Location(str(path)), "could not put its first layer in int8"))
+        return out.read_bytes()

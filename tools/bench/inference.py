@@ -99,6 +99,20 @@ def main() -> None:
                 base, _ = frame_us(agent_frame, args.seconds)
                 fields += [f"{name}_{n}_us={us:.0f}", f"{name}_{n}_min_us={fastest:.0f}"]
                 fields += [f"{name}_{n}_agent_us={base:.0f}", f"{name}_{n}_speedup={base / us:.1f}"]
+                if kind == "mlp-fs":
+                    fast = PolicyRuntime(runtime.path, max_agents=n, int8=True)
+                    fast_ids = np.array([fast.add() for _ in range(n)])
+                    checked = []
+
+                    def int8_frame(fast=fast, ids=fast_ids, n=n, tick=tick, checked=checked):
+                        t = next(tick) % 8
+                        out = fast.act(ids, pool[t * n : (t + 1) * n])
+                        checked.append(fast.checked / n)
+                        return out
+
+                    us8, fastest8 = frame_us(int8_frame, args.seconds)
+                    fields += [f"{name}_{n}_int8_us={us8:.0f}", f"{name}_{n}_int8_min_us={fastest8:.0f}"]
+                    fields.append(f"{name}_{n}_int8_checked={np.mean(checked):.3f}")
                 for a in ids:
                     runtime.remove(int(a))
     print(f"inference core={core} " + " ".join(fields) + f" load1={os.getloadavg()[0]:.1f}")
