@@ -1,26 +1,28 @@
 """Behavior cloning (the paper's eq. 17): a recorded dataset into an mlp, mlp-fs or gpt2 policy run dir.
 
 Training reads the dataset's train episodes straight from its memory-mapped shards: each batch
-draws row indices and gathers their windows (:func:`opfor.policies.gather_windows`, the same
+draws row indices and gathers their windows (:func:`opfor.policies.window_rows`, the same
 padding rule the policy acts with), so the observations are never copied into memory whole.
 
 - **Labels.** The MLP kinds predict the action of a window's last step. GPT-2 is trained the way
-  sequence models are: one pass predicts the action at many positions of a window at once
-  (position t from steps 0..t under causal attention), each step labelled once per epoch. By
-  default the last half of each window's positions carry labels, so every label sees at least
-  half a window of history (``label_positions``; set it to ``frames`` to label every position).
-  Windows end on a stride-``label_positions`` grid with a random phase per episode and epoch;
-  padding slots carry no label.
+  sequence models are, and exactly the way it acts: a step's features depend on its window alone
+  (:class:`~opfor.policies.networks.GPT2Base`: local attention, relative positions), so one causal
+  pass over a run of ``sequence_steps`` consecutive steps of an episode, preceded by the
+  ``frames - 1`` steps before them as context, gives *every* step of the run the prediction the
+  policy makes at that step. Runs start on a grid with a random phase per episode and epoch, so
+  each step is labelled once per epoch, at about ``1 + (frames - 1) / sequence_steps`` tokens a label
+  instead of a window's ``frames``.
 - **Value head.** Fitted by MSE to the discounted return-to-go of the recorded rewards
   (``gamma``), weighted by ``value_coef``, so PPO starts from a critic that knows the task. Its
   gradient stops at the shared base, which learns from the actions alone (the regression of
   noisy returns through the base cost accuracy). Returns are cut at an episode's end
   (truncated episodes are not bootstrapped).
-- **Accuracy** is always measured the way the policy acts: the window ending at each step, the
-  prediction of its last position. ``test_accuracy`` covers every step of the held-out test
-  episodes (the paper's Table 4); ``train_accuracy`` a seeded sample of as many train steps.
-  After each epoch a fixed sample of ``eval_steps`` test steps is scored (a transformer scores
-  a whole window per step, which costs more than training on it).
+- **Accuracy** is always measured the way the policy acts: the prediction from the window ending
+  at each step (for GPT-2, through the same runs of steps, which give exactly that prediction).
+  ``test_accuracy`` covers every step of the held-out test episodes (the paper's Table 4);
+  ``train_accuracy`` the steps of a seeded sample of train episodes, about as many steps. After
+  each epoch the steps of a fixed sample of test episodes, at least ``eval_steps`` of them, are
+  scored.
 - Per-epoch checkpoints (``RUN/checkpoint.pt``) make an interrupted clone resumable; TensorBoard
   logs go to ``RUN/tb``.
 """
@@ -52,7 +54,6 @@ from opfor.policies import (
     arena_differences,
     build_policy,
     check_spaces,
-    gather_windows,
     save_run,
     window_rows,
 )
@@ -67,7 +68,7 @@ class CloneConfig:
 
     epochs: int = field(10, "passes over the train episodes", min=1)
     batch_size: int = field(
-        512, "labelled steps per batch (gpt2: of batch_size // label_positions windows)", min=1
+        512, "labelled steps per batch (gpt2: batch_size // sequence_steps runs of steps)", min=1
     )
     lr: float = field(1e-3, "peak learning rate (Adam; linear warm-up, then cosine decay to 0)", min=0.0)
     warmup: float = field(
@@ -76,15 +77,16 @@ class CloneConfig:
     gamma: float = field(0.99, "discount of the returns the value head is fitted to", min=0.0, max=1.0)
     value_coef: float = field(0.5, "weight of the value loss beside the cross-entropy", min=0.0)
     seed: int = field(0, "seeds the initial weights and the order of the batches")
-    label_positions: int = field(
-        0,
-        "gpt2: labelled positions at the end of each window (0: half the window; frames: all of them)",
-        min=0,
+    sequence_steps: int = field(
+        64,
+        "gpt2: consecutive steps labelled by one causal pass (plus frames - 1 steps of context before them)",
+        min=1,
     )
     eval_batch_size: int = field(2048, "windows per forward pass when measuring accuracy", min=1)
     eval_steps: int = field(
         20_000,
-        "test steps scored after each epoch (a fixed sample; 0: all); the final score uses all",
+        "test steps scored after each epoch (those of a fixed sample of episodes; 0: all); "
+        "the final score uses all",
         min=0,
     )
 
@@ -132,32 +134,85 @@ class WindowSource:
     def windows(self, rows: np.ndarray) -> np.ndarray:
         """The windows ``(B, frames, D)`` ending at global ``rows`` (fastest when rows are sorted)."""
         rows = np.asarray(rows, np.int64)
-        which = np.searchsorted(self.offsets, rows, side="right") - 1
+        return self.gather(*window_rows(rows, self.first[rows], self.frames))
+
+    def gather(self, idx: np.ndarray, valid: np.ndarray) -> np.ndarray:
+        """Observations ``(B, T, D)`` at global rows ``idx`` (B, T), zeros where not ``valid``.
+
+        Each line of ``idx`` lies in one episode (so one shard); invalid entries must still be a
+        row of it (e.g. clamped). Fastest when the lines are sorted.
+        """
+        which = np.searchsorted(self.offsets, idx[:, -1], side="right") - 1
         order = None
-        if len(rows) > 1 and np.any(which[1:] < which[:-1]):
+        if len(idx) > 1 and np.any(which[1:] < which[:-1]):
             # Gather shard by shard, then restore the order with one integer scatter: boolean
             # masks per shard cost more than the gathering itself.
             order = np.argsort(which, kind="stable")
-            rows, which = rows[order], which[order]
+            idx, valid, which = idx[order], valid[order], which[order]
         bounds = np.flatnonzero(np.r_[True, which[1:] != which[:-1], True])
-        out = np.empty((len(rows), self.frames, self.dataset.observation_space.shape[0]), np.float32)
+        b, t = idx.shape
+        out = np.empty((b, t, self.dataset.observation_space.shape[0]), np.float32)
         for lo, hi in itertools.pairwise(bounds):
             shard = int(which[lo])
-            base = self.offsets[shard]
-            r = rows[lo:hi]
-            out[lo:hi] = gather_windows(self.obs[shard], r - base, self.first[r] - base, self.frames)
+            rows = (idx[lo:hi] - self.offsets[shard]).ravel()
+            out[lo:hi] = np.asarray(self.obs[shard][rows], dtype=np.float32).reshape(hi - lo, t, -1)
+        out[~valid] = 0.0
         if order is None:
             return out
         restored = np.empty_like(out)
         restored[order] = out
         return restored
 
+    def runs(self, rows: np.ndarray, steps: int, phase: np.ndarray | None = None) -> StepRuns:
+        """``rows`` (sorted, a set of steps) grouped into runs of at most ``steps`` consecutive steps.
+
+        Within an episode run boundaries fall where ``(step + phase) % steps == 0`` (``phase`` per
+        row, constant within an episode; default 0). Each run's line starts ``frames - 1`` steps
+        before the run's first possible step, so every step in it sees its whole window.
+        """
+        rows = np.asarray(rows, np.int64)
+        first = self.first[rows]
+        phase = np.zeros(len(rows), np.int64) if phase is None else phase
+        grid = (rows - first + phase) // steps
+        is_new = np.r_[True, (first[1:] != first[:-1]) | (grid[1:] != grid[:-1])]
+        run_of = np.cumsum(is_new) - 1
+        heads = np.flatnonzero(is_new)
+        run_first = first[heads]
+        # The first step each run may hold: its grid cell's start, not before the episode's.
+        start = np.maximum(run_first + grid[heads] * steps - phase[heads], run_first)
+        context = self.frames - 1
+        idx = start[:, None] - context + np.arange(steps + context)[None, :]
+        inside = idx >= run_first[:, None]
+        clamped = np.clip(idx, 0, len(self.first) - 1)
+        valid = inside & (self.first[clamped] == run_first[:, None])
+        idx = np.where(valid, clamped, start[:, None])
+        label = np.zeros(idx.shape, bool)
+        label[run_of, rows - start[run_of] + context] = True
+        return StepRuns(idx, valid, label)
+
+
+@dataclass
+class StepRuns:
+    """Lines of consecutive steps ``idx`` (R, T) (global rows; ``valid`` False where there is no
+    step of the episode), and which positions are the steps asked for (``label``)."""
+
+    idx: np.ndarray
+    valid: np.ndarray
+    label: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.idx)
+
+    def select(self, which) -> StepRuns:
+        """The runs ``which`` (indices or a slice)."""
+        return StepRuns(self.idx[which], self.valid[which], self.label[which])
+
 
 @dataclass
 class Batch:
     """One training batch: windows and, per position, label, return and whether it is trained on."""
 
-    windows: torch.Tensor  # (B, T_in, D)
+    windows: torch.Tensor  # (B, T_in, D); the labels are those of the last T positions
     actions: torch.Tensor  # (B, T)
     returns: torch.Tensor  # (B, T)
     mask: torch.Tensor  # (B, T) bool
@@ -169,25 +224,20 @@ class Batch:
         return int(self.mask.sum())
 
 
-def labelled_positions(frames: int, label_positions: int = 0) -> int:
-    """How many of a GPT-2 window's last positions carry labels (0: half the window, rounded up)."""
-    return min(frames, label_positions or (frames + 1) // 2)
-
-
 def epoch_batches(
     source: WindowSource,
     train_rows: np.ndarray,
     sequence: bool,
     batch_size: int,
     rng: np.random.Generator,
-    label_positions: int = 0,
+    sequence_steps: int = 64,
 ) -> Iterator[Batch]:
     """One epoch's batches over ``train_rows``, every step labelled once, in a seeded random order.
 
-    With ``sequence`` (gpt2) each window labels its last ``k = labelled_positions(frames,
-    label_positions)`` positions, so a label always sees at least ``frames - k + 1`` steps.
+    With ``sequence`` (gpt2) a batch is ``batch_size // sequence_steps`` runs of consecutive
+    steps (:meth:`WindowSource.runs`, with a random phase per episode), each position labelled
+    with its step's action where it is one of ``train_rows``.
     """
-    n = source.frames
     if not sequence:
         order = rng.permutation(train_rows)
         for i in range(0, len(order), batch_size):
@@ -201,31 +251,24 @@ def epoch_batches(
                 rows[:, None],
             )
         return
-    # Per episode a random phase p puts window ends at the steps s with (s + p) % k == k - 1, plus
-    # the episode's last step; the window ending at s labels the steps after the previous grid
-    # end, s - (s + p) % k - 1 (at most k of them), so every step is labelled exactly once.
-    k = labelled_positions(n, label_positions)
-    first = source.first[train_rows]
+    rows = np.sort(train_rows)
+    first = source.first[rows]
     starts = np.flatnonzero(np.r_[True, first[1:] != first[:-1]])
-    lengths = np.diff(np.r_[starts, len(train_rows)])
-    phase = np.repeat(rng.integers(0, k, size=len(starts)), lengths)
-    offset = (train_rows - first + phase) % k
-    is_end = (offset == k - 1) | np.r_[first[1:] != first[:-1], True]
-    ends = train_rows[is_end]
-    prev_end = np.maximum(ends - offset[is_end] - 1, first[is_end] - 1)
-    order = rng.permutation(len(ends))
-    per_batch = max(1, batch_size // k)
+    lengths = np.diff(np.r_[starts, len(rows)])
+    phase = np.repeat(rng.integers(0, sequence_steps, size=len(starts)), lengths)
+    runs = source.runs(rows, sequence_steps, phase)
+    context = source.frames - 1
+    order = rng.permutation(len(runs))
+    per_batch = max(1, batch_size // sequence_steps)
     for i in range(0, len(order), per_batch):
-        sel = np.sort(order[i : i + per_batch])
-        rows, before = ends[sel], prev_end[sel]
-        idx, valid = window_rows(rows, source.first[rows], n)
-        mask = valid & (idx > before[:, None])
+        part = runs.select(np.sort(order[i : i + per_batch]))
+        steps = part.idx[:, context:]  # the positions that may carry labels; before them, context
         yield Batch(
-            torch.from_numpy(source.windows(rows)),
-            torch.from_numpy(source.actions[idx]),
-            torch.from_numpy(source.returns[idx]),
-            torch.from_numpy(mask),
-            idx,
+            torch.from_numpy(source.gather(part.idx, part.valid)),
+            torch.from_numpy(source.actions[steps]),
+            torch.from_numpy(source.returns[steps]),
+            torch.from_numpy(part.label[:, context:]),
+            steps,
         )
 
 
@@ -235,7 +278,9 @@ def batch_loss(
     """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions)."""
     # The base learns from the actions alone: the returns of a noisy reward are mostly
     # unpredictable, and their regression gradient, flowing into the base, cost accuracy.
-    logits, values = policy.sequence_outputs(batch.windows, value_through_base=False)
+    logits, values = policy.sequence_outputs(
+        batch.windows, value_through_base=False, last=batch.mask.shape[1]
+    )
     m = batch.mask
     logits, values, actions, returns = logits[m], values[m], batch.actions[m], batch.returns[m]
     ce = F.cross_entropy(logits, actions)
@@ -245,15 +290,36 @@ def batch_loss(
 
 
 @torch.inference_mode()
-def predict_actions(policy: OpforPolicy, source: WindowSource, rows: np.ndarray, batch: int) -> np.ndarray:
-    """The policy's most probable action at each of ``rows``, from the window ending there."""
+def predict_actions(
+    policy: OpforPolicy, source: WindowSource, rows: np.ndarray, batch: int, run_steps: int = 256
+) -> np.ndarray:
+    """The policy's most probable action at each of ``rows``, from the window ending there.
+
+    A gpt2 policy scores runs of up to ``run_steps`` consecutive rows in one pass each (the same
+    prediction as its window's, at a token a step when the rows are whole episodes); ``batch``
+    counts windows, or steps of runs.
+    """
     was_training = policy.training
     policy.set_training_mode(False)
+    rows = np.asarray(rows, np.int64)
     out = np.empty(len(rows), np.int64)
-    for i in range(0, len(rows), batch):
-        r = rows[i : i + batch]
-        logits, _ = policy.logits_and_values(torch.from_numpy(source.windows(r)))
-        out[i : i + len(r)] = logits.argmax(-1).numpy()
+    if policy.policy_config.kind == "gpt2":
+        order = np.argsort(rows, kind="stable")
+        runs = source.runs(rows[order], run_steps)
+        done = 0
+        per_pass = max(1, batch // run_steps)
+        for i in range(0, len(runs), per_pass):
+            part = runs.select(slice(i, i + per_pass))
+            windows = torch.from_numpy(source.gather(part.idx, part.valid))
+            logits, _ = policy.sequence_outputs(windows, last=run_steps)
+            picked = logits[torch.from_numpy(part.label[:, -run_steps:])].argmax(-1).numpy()
+            out[order[done : done + len(picked)]] = picked
+            done += len(picked)
+    else:
+        for i in range(0, len(rows), batch):
+            r = rows[i : i + batch]
+            logits, _ = policy.logits_and_values(torch.from_numpy(source.windows(r)))
+            out[i : i + len(r)] = logits.argmax(-1).numpy()
     policy.set_training_mode(was_training)
     return out
 
@@ -334,7 +400,7 @@ def clone(
 
     torch.manual_seed(cfg.seed)
     net = build_policy(policy_cfg, dataset.observation_space, dataset.action_space, cfg.lr)
-    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
+    optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     source = WindowSource(dataset, policy_cfg.frames, cfg.gamma)
     train_rows = source.rows(dataset.train_episodes)
     test_rows = source.rows(dataset.test_episodes)
@@ -345,10 +411,8 @@ def clone(
     sample_rng = np.random.default_rng([cfg.seed, 0x7E57])
     epoch_test_rows = test_rows
     if 0 < cfg.eval_steps < len(test_rows):
-        epoch_test_rows = np.sort(sample_rng.choice(test_rows, size=cfg.eval_steps, replace=False))
-    train_sample = np.sort(
-        sample_rng.choice(train_rows, size=min(len(test_rows), len(train_rows)), replace=False)
-    )
+        epoch_test_rows = _episode_sample(dataset, dataset.test_episodes, cfg.eval_steps, sample_rng)
+    train_sample = _episode_sample(dataset, dataset.train_episodes, len(test_rows), sample_rng)
     history: list[dict[str, Any]] = []
     start_epoch, seconds = 0, 0.0
     if checkpoint is not None:
@@ -369,7 +433,7 @@ def clone(
                 net,
                 optimizer,
                 scheduler,
-                epoch_batches(source, train_rows, sequence, cfg.batch_size, rng, cfg.label_positions),
+                epoch_batches(source, train_rows, sequence, cfg.batch_size, rng, cfg.sequence_steps),
                 cfg.value_coef,
                 on_batch=bar.batch_hook(f"epoch {epoch + 1}/{cfg.epochs}", per_epoch),
                 writer=writer,
@@ -455,10 +519,20 @@ def clone(
 def _batches_per_epoch(source: WindowSource, train_rows: np.ndarray, sequence: bool, cfg: CloneConfig) -> int:
     if not sequence:
         return math.ceil(len(train_rows) / cfg.batch_size)
-    # Grid windows per epoch: about steps / k, plus one per episode for its tail.
-    k = labelled_positions(source.frames, cfg.label_positions)
+    # Runs per epoch: about steps / sequence_steps, plus one per episode for its tail.
+    k = cfg.sequence_steps
     episodes = int(np.sum(np.r_[True, source.first[train_rows][1:] != source.first[train_rows][:-1]]))
     return math.ceil((len(train_rows) / k + episodes) / max(1, cfg.batch_size // k))
+
+
+def _episode_sample(
+    dataset: Dataset, episodes: np.ndarray, steps: int, rng: np.random.Generator
+) -> np.ndarray:
+    """The sorted rows of a seeded sample of ``episodes`` holding at least ``steps`` steps (or all)."""
+    order = rng.permutation(episodes)
+    lengths = np.array([dataset.episodes[k].length for k in order])
+    count = int(np.searchsorted(np.cumsum(lengths), steps) + 1)
+    return np.sort(dataset.episode_rows(np.sort(order[:count])))
 
 
 def train_epoch(

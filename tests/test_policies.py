@@ -103,22 +103,30 @@ def test_online_and_offline_windows_are_the_same():
     assert env.observation_space.shape == (5, OBS_DIM) and env.observation_space.contains(online[3])
 
 
-@pytest.mark.parametrize(("sequence", "label_positions"), [(False, 0), (True, 0), (True, 6), (True, 1)])
-def test_an_epoch_labels_every_train_step_once(dataset, sequence, label_positions):
-    """Batches label each train step exactly once, with its action, never a padding slot."""
+@pytest.mark.parametrize(
+    ("sequence", "steps", "subset"),
+    [(False, 64, False), (True, 64, False), (True, 5, False), (True, 1, False), (True, 7, True)],
+)
+def test_an_epoch_labels_every_train_step_once(dataset, sequence, steps, subset):
+    """Batches label each train step exactly once, with its action, never a padding slot; a gpt2
+    label's position has the step's whole window before it in its run of steps."""
     source = WindowSource(dataset, 6, 0.99)
     rows = source.rows(dataset.train_episodes)
-    batches = list(epoch_batches(source, rows, sequence, 64, np.random.default_rng(0), label_positions))
+    if subset:  # e.g. BC on some actions only: the steps between them are context, not labels
+        rows = rows[::3]
+    batches = list(epoch_batches(source, rows, sequence, 64, np.random.default_rng(0), steps))
     labelled = np.concatenate([b.rows[b.mask.numpy()] for b in batches])
     np.testing.assert_array_equal(np.sort(labelled), rows)
     for b in batches:
         m = b.mask.numpy()
         np.testing.assert_array_equal(b.actions.numpy()[m], source.actions[b.rows[m]])
-        # A labelled position holds its own step's observation (the window's slot for it).
-        slot = b.windows[:, -b.mask.shape[1] :].numpy()[m]
-        np.testing.assert_array_equal(slot, source.windows(b.rows[m])[:, -1])
-        if sequence:
-            assert not m[:, : 6 - (label_positions or 3)].any()
+        if not sequence:
+            np.testing.assert_array_equal(b.windows[:, -1].numpy(), source.windows(b.rows[:, 0])[:, -1])
+            continue
+        assert m.shape[1] == steps and b.windows.shape[1] == steps + 5  # 5 steps of context first
+        for line, pos in zip(*np.nonzero(m), strict=True):
+            window = b.windows[line, pos : pos + 6].numpy()
+            np.testing.assert_array_equal(window, source.windows(b.rows[line, pos : pos + 1])[0])
 
 
 @pytest.mark.parametrize("kind", KINDS)
@@ -136,19 +144,52 @@ def test_every_position_pass_matches_the_acting_pass(kind):
     assert seq_logits.shape[1] == (policy.policy_config.frames if kind == "gpt2" else 1)
 
 
-def test_gpt2_positions_see_only_the_past():
-    """Causal attention: changing later observations leaves earlier positions' outputs alone."""
+def gpt2_base(frames: int = 8):
+    """A tiny gpt2 policy's transformer base."""
     torch.manual_seed(0)
     policy = build_policy(
-        PolicyConfig(kind="gpt2", frames=8, **TINY), observation_space(ArenaConfig()), spaces.Discrete(7)
+        PolicyConfig(kind="gpt2", frames=frames, **TINY), observation_space(ArenaConfig()), spaces.Discrete(7)
     )
-    a = torch.rand(2, 8, OBS_DIM)
-    b = a.clone()
-    b[:, 5:] = torch.rand(2, 3, OBS_DIM)
-    la, _ = policy.sequence_outputs(a)
-    lb, _ = policy.sequence_outputs(b)
-    torch.testing.assert_close(la[:, :5], lb[:, :5])
-    assert not torch.allclose(la[:, 5:], lb[:, 5:])
+    return policy.features_extractor
+
+
+def windows_of(run: torch.Tensor, frames: int, start: int = 0) -> torch.Tensor:
+    """The windows ending at every step of one episode's run ``(T, D)`` that starts at ``start``."""
+    idx = torch.arange(len(run))[:, None] + torch.arange(1 - frames, 1)[None, :]
+    windows = run[idx.clamp(min=start)]
+    windows[idx < start] = 0.0
+    return windows
+
+
+def test_gpt2_one_pass_over_a_run_gives_every_step_its_window_features():
+    """The masked single pass over a long run equals the per-window pass at every step: after
+    zero padding (an episode that starts late) and across an episode start given explicitly."""
+    base = gpt2_base(frames=8)
+    run = torch.rand(2, 60, OBS_DIM)
+    run[1, :17] = 0.0  # row 1: the episode begins at step 17
+    with torch.no_grad():
+        features = base.forward_sequence(run)
+        torch.testing.assert_close(features[0], base(windows_of(run[0], 8)))
+        torch.testing.assert_close(features[1, 17:], base(windows_of(run[1], 8))[17:])
+        starts = torch.zeros(2, 60, dtype=torch.bool)
+        starts[0, 25] = True  # row 0: one episode ends at 24, the next starts at 25
+        split = base.forward_sequence(run, episode_start=starts)
+        torch.testing.assert_close(split[0, :25], base(windows_of(run[0, :25], 8)))
+        torch.testing.assert_close(split[0, 25:], base(windows_of(run[0, 25:], 8)))
+
+
+def test_gpt2_sees_exactly_its_window():
+    """Causal and local: step t depends on steps t-7..t of an 8-step window, on nothing earlier or later."""
+    base = gpt2_base(frames=8)
+    assert sum(base.spans) == 7
+    a = torch.rand(1, 30, OBS_DIM)
+    with torch.no_grad():
+        for step, changes in ((20, range(20, 28)), (12, range(12, 20)), (27, range(27, 30))):
+            b = a.clone()
+            b[0, step] = torch.rand(OBS_DIM)
+            fa, fb = base.forward_sequence(a)[0], base.forward_sequence(b)[0]
+            differs = [t for t in range(30) if not torch.allclose(fa[t], fb[t])]
+            assert differs == list(changes)
 
 
 def test_policy_config_is_checked():

@@ -3,7 +3,8 @@
 A base maps a window ``(B, frames, obs_dim)`` to features ``(B, F)`` for the policy and value
 heads. ``forward_sequence`` gives features at every position ``(B, T, F)``: the MLP bases have
 one position (the whole window), the transformer one per observation, each position seeing only
-itself and earlier ones (causal attention), so that cloning can train every position at once.
+the ``frames`` steps up to itself (local causal attention, relative positions), so that one pass
+over a long run of steps gives each of them the features of its own window.
 """
 
 from __future__ import annotations
@@ -35,12 +36,35 @@ class MlpBase(BaseFeaturesExtractor):
         return self.net(observations).unsqueeze(1)
 
 
+def attention_spans(frames: int, layers: int) -> tuple[int, ...]:
+    """How far back each transformer layer attends: ``frames - 1`` steps shared out, lower layers first.
+
+    The spans add up to ``frames - 1``, so the last position of a window sees the whole window
+    and no position's features ever depend on anything older: a step's features are the same in
+    a window of ``frames`` observations and in any longer sequence that holds that window.
+    """
+    base, extra = divmod(frames - 1, layers)
+    return tuple(base + (1 if i < extra else 0) for i in range(layers))
+
+
 class GPT2Base(BaseFeaturesExtractor):
     """A randomly initialised decoder-only GPT-2 over linear embeddings of each observation (eqs. 15-16).
 
-    Built from a ``GPT2Config`` (nothing is downloaded); dropout is 0 everywhere because PPO
-    compares the action probabilities of two passes over the same data. Token embeddings are
-    unused (``inputs_embeds`` is fed), so the vocabulary has one entry.
+    GPT-2's own blocks and final layer norm, built from a ``GPT2Config`` by ``transformers``
+    (nothing is downloaded), with two changes that make a step's features depend on its window
+    alone, wherever that window sits in a sequence:
+
+    - **Relative positions.** No absolute position embedding: each layer adds to its attention
+      scores a learned bias per head and distance (query step minus key step), started at
+      ALiBi's slopes so that the heads begin with different reaches into the past.
+    - **Local attention.** Layer ``l`` attends to the last :func:`attention_spans` ``[l]`` steps
+      (and the step itself); the spans add up to ``frames - 1``. Keys that are no observation
+      (all-zero rows: the window's padding before an episode's first step) are never attended.
+
+    So one causal pass over a long run of consecutive steps gives every step exactly the
+    features of the window ending there (:meth:`forward_sequence`), at one token per step instead
+    of ``frames``. Dropout is 0 everywhere because PPO compares the action probabilities of two
+    passes over the same data.
     """
 
     def __init__(
@@ -59,29 +83,107 @@ class GPT2Base(BaseFeaturesExtractor):
             resid_pdrop=0.0,
             embd_pdrop=0.0,
             attn_pdrop=0.0,
+            # The exact GELU that GPT-2's tanh formula approximates: on CPU torch computes it
+            # about 10x faster (erf is vectorised, tanh's approximation is not), 15% of a step.
+            activation_function="gelu",
             bos_token_id=None,
             eos_token_id=None,
             use_cache=False,
         )
-        # Eager attention: as fast as SDPA at these sizes on CPU, deterministic, and it exports to ONNX.
-        config._attn_implementation = "eager"
+        gpt2 = GPT2Model(config)  # GPT-2's initialisation of the blocks (scaled residual projections)
+        self.blocks = gpt2.h
+        self.ln_f = gpt2.ln_f
+        self.initializer_range = config.initializer_range
+        self.spans = attention_spans(frames, transformer_layers)
+        slopes = 2.0 ** (-8.0 * torch.arange(1, heads + 1) / heads)
+        self.distance_bias = nn.ParameterList(
+            nn.Parameter(-slopes[:, None] * torch.arange(span + 1)[None, :].float()) for span in self.spans
+        )
         self.embed = nn.Linear(obs_dim, embed)
-        self.transformer = GPT2Model(config)
         self.init_embedding()
 
     def init_embedding(self) -> None:
-        """GPT-2's own embedding init, N(0, initializer_range): observation and position embeddings
-        start at one scale, so that attention can tell positions apart (which counting needs)."""
-        nn.init.normal_(self.embed.weight, std=self.transformer.config.initializer_range)
+        """GPT-2's own embedding init, N(0, initializer_range), for the observation embedding."""
+        nn.init.normal_(self.embed.weight, std=self.initializer_range)
         nn.init.zeros_(self.embed.bias)
 
-    def forward_sequence(self, observations: torch.Tensor) -> torch.Tensor:
-        """Hidden state at every position of the window (position t attends to 0..t)."""
-        return self.transformer(inputs_embeds=self.embed(observations)).last_hidden_state
+    def forward_sequence(
+        self, observations: torch.Tensor, episode_start: torch.Tensor | None = None, last: int | None = None
+    ) -> torch.Tensor:
+        """Hidden states ``(B, last, F)`` at the last ``last`` positions (default: all) of runs of
+        consecutive steps ``(B, T, D)``.
+
+        Position t sees steps ``t - frames + 1 .. t`` of its run, skipping all-zero rows; with
+        ``episode_start`` (B, T) bool, not across the start of an episode. A window is the run of
+        its ``frames`` steps; any step whose window lies inside a run gets the window's features.
+        Each layer computes only the positions that the ones asked for read: for the last step of
+        a window, 1 in the top layer, ``1 + span`` below it, and so on.
+        """
+        observations = observations.float()
+        t = observations.shape[1]
+        need = [t if last is None else last]  # positions each layer's output must hold, top down
+        for span in reversed(self.spans):
+            need.append(min(t, need[-1] + span))
+        need.reverse()  # need[0]: the embeddings; need[i + 1]: the output of block i
+        is_key = (observations != 0).any(-1)[:, t - need[0] :]  # a real observation, not padding
+        episode = None
+        if episode_start is not None:
+            episode = torch.cumsum(episode_start.long(), dim=1)[:, t - need[0] :]
+        hidden = self.embed(observations[:, t - need[0] :])
+        layers = zip(self.blocks, self.spans, self.distance_bias, strict=True)
+        for i, (block, span, bias) in enumerate(layers):
+            n_in, n_out = need[i], need[i + 1]
+            keys_in = is_key[:, need[0] - n_in :]
+            episode_in = None if episode is None else episode[:, need[0] - n_in :]
+            allowed = _band_keys(keys_in, episode_in, span)[:, n_in - n_out :]
+            attended = _local_attention(block.attn, block.ln_1(hidden), span, bias, allowed)
+            hidden = hidden[:, n_in - n_out :] + attended
+            hidden = hidden + block.mlp(block.ln_2(hidden))
+        return self.ln_f(hidden)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         """The last position's hidden state: the current step, having seen the whole window."""
-        return self.forward_sequence(observations)[:, -1]
+        return self.forward_sequence(observations, last=1)[:, 0]
+
+
+def _band(x: torch.Tensor, span: int, fill: float | bool = 0) -> torch.Tensor:
+    """``(B, T, span + 1, ...)``: for each position t the entries at t - span .. t of ``x`` (B, T, ...)
+    (``fill`` before the start), oldest first, the position itself last."""
+    t = x.shape[1]
+    pad = torch.full((x.shape[0], span, *x.shape[2:]), fill, dtype=x.dtype, device=x.device)
+    padded = torch.cat([pad, x], dim=1)
+    return torch.stack([padded[:, i : i + t] for i in range(span + 1)], dim=2)
+
+
+def _band_keys(is_key: torch.Tensor, episode: torch.Tensor | None, span: int) -> torch.Tensor:
+    """Which of the ``span + 1`` keys of each position it attends to ``(B, T, span + 1)``: real
+    observations of its episode, and always itself."""
+    allowed = _band(is_key, span, False)
+    if episode is not None:
+        allowed = allowed & (_band(episode, span, -1) == episode[:, :, None])
+    allowed[:, :, -1] = True
+    return allowed
+
+
+def _local_attention(
+    attn, x: torch.Tensor, span: int, bias: torch.Tensor, allowed: torch.Tensor
+) -> torch.Tensor:
+    """GPT-2's attention (``attn``'s projections and scaling) of the last ``allowed.shape[1]``
+    positions of ``x`` over each one's last ``span`` steps and itself, with the per-head distance
+    ``bias`` (heads, span + 1) added to the scores.
+
+    Banded rather than a masked ``T x T`` product: a long run costs what its windows' last steps do.
+    """
+    b, t, _ = x.shape
+    n = allowed.shape[1]
+    heads, dim = attn.num_heads, attn.head_dim
+    q, k, v = (part.view(b, t, heads, dim) for part in attn.c_attn(x).split(attn.split_size, dim=2))
+    keys, values = _band(k, span)[:, t - n :], _band(v, span)[:, t - n :]  # (B, n, W, H, dim)
+    scores = (q[:, t - n :, None] * keys).sum(-1) * attn.scaling + bias.flip(-1).T  # (B, n, W, H)
+    scores = scores.masked_fill(~allowed[..., None], torch.finfo(scores.dtype).min)
+    weights = torch.softmax(scores, dim=2)
+    out = (weights[..., None] * values).sum(2)  # (B, n, H, dim)
+    return attn.c_proj(out.reshape(b, n, heads * dim))
 
 
 def _flat_dim(space: spaces.Box) -> int:

@@ -139,15 +139,22 @@ class OpforPolicy(ActorCriticPolicy):
         return data
 
     def sequence_outputs(
-        self, windows: torch.Tensor, value_through_base: bool = True
+        self, windows: torch.Tensor, value_through_base: bool = True, last: int | None = None
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """Action logits ``(B, T, A)`` and values ``(B, T)`` at every position of the windows.
+        """Action logits ``(B, T, A)`` and values ``(B, T)`` at the last ``last`` positions
+        (default: every position) of the windows.
 
-        For the MLP kinds T is 1 (the prediction for the window's last step); for gpt2 position
-        t predicts step t from steps 0..t, the same computation the acting pass does at T-1.
-        Without ``value_through_base`` the value's gradient stops at the base's features.
+        For the MLP kinds T is 1 (the prediction for the window's last step). For gpt2 the input
+        may be any run of consecutive steps ``(B, T_in, D)`` (zero rows where there is no step),
+        and position t predicts step t from the ``frames`` steps up to it: exactly what the policy
+        acts on at that step. Without ``value_through_base`` the value's gradient stops at the
+        base's features.
         """
-        features = self.features_extractor.forward_sequence(windows.float())
+        base = self.features_extractor
+        if isinstance(base, GPT2Base):
+            features = base.forward_sequence(windows.float(), last=last)
+        else:
+            features = base.forward_sequence(windows.float())
         latent_pi = self.mlp_extractor.forward_actor(features)
         latent_vf = self.mlp_extractor.forward_critic(features if value_through_base else features.detach())
         return self.action_net(latent_pi), self.value_net(latent_vf).squeeze(-1)
