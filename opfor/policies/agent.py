@@ -6,6 +6,7 @@ import numpy as np
 import torch
 
 from opfor.policies.history import History
+from opfor.policies.networks import GPT2Base, KVCache
 from opfor.policies.run import Run
 
 
@@ -26,6 +27,9 @@ class PolicyAgent:
         self._started = False
         self.last_action_probs = np.zeros(int(self.policy.action_space.n))
         self.last_value = 0.0
+        # gpt2 carries its keys and values from decision to decision (exact: see GPT2Base.streaming).
+        base = self.policy.features_extractor
+        self.kv_cache = KVCache() if isinstance(base, GPT2Base) else None
 
     def reset(self) -> None:
         """Start an episode: the next observation is its first."""
@@ -41,7 +45,12 @@ class PolicyAgent:
     @torch.inference_mode()
     def act(self, obs: np.ndarray, percepts: list[float] | None = None) -> int:
         """The policy's action for this observation (and the ones before it in the episode)."""
-        logits, value = self.policy.logits_and_values(torch.from_numpy(self.window(obs))[None])
+        window = torch.from_numpy(self.window(obs))[None]
+        if self.kv_cache is None:
+            logits, value = self.policy.logits_and_values(window)
+        else:
+            with self.policy.features_extractor.streaming(self.kv_cache):
+                logits, value = self.policy.logits_and_values(window)
         probs = torch.softmax(logits[0], -1).numpy().astype(np.float64)
         self.last_action_probs = probs
         self.last_value = float(value[0])

@@ -9,6 +9,9 @@ over a long run of steps gives each of them the features of its own window.
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Iterator
+
 import torch
 from gymnasium import spaces
 from stable_baselines3.common.torch_layers import BaseFeaturesExtractor
@@ -101,6 +104,7 @@ class GPT2Base(BaseFeaturesExtractor):
         )
         self.embed = nn.Linear(obs_dim, embed)
         self.init_embedding()
+        self._stream: KVCache | None = None
 
     def init_embedding(self) -> None:
         """GPT-2's own embedding init, N(0, initializer_range), for the observation embedding."""
@@ -108,7 +112,11 @@ class GPT2Base(BaseFeaturesExtractor):
         nn.init.zeros_(self.embed.bias)
 
     def forward_sequence(
-        self, observations: torch.Tensor, episode_start: torch.Tensor | None = None, last: int | None = None
+        self,
+        observations: torch.Tensor,
+        episode_start: torch.Tensor | None = None,
+        last: int | None = None,
+        cache: list | None = None,
     ) -> torch.Tensor:
         """Hidden states ``(B, last, F)`` at the last ``last`` positions (default: all) of runs of
         consecutive steps ``(B, T, D)``.
@@ -117,7 +125,9 @@ class GPT2Base(BaseFeaturesExtractor):
         ``episode_start`` (B, T) bool, not across the start of an episode. A window is the run of
         its ``frames`` steps; any step whose window lies inside a run gets the window's features.
         Each layer computes only the positions that the ones asked for read: for the last step of
-        a window, 1 in the top layer, ``1 + span`` below it, and so on.
+        a window, 1 in the top layer, ``1 + span`` below it, and so on. A ``cache`` list receives,
+        per layer, the keys, values and key mask of the last ``span`` positions (what the next
+        step of the run reads: :meth:`forward_step`).
         """
         observations = observations.float()
         t = observations.shape[1]
@@ -136,14 +146,83 @@ class GPT2Base(BaseFeaturesExtractor):
             keys_in = is_key[:, need[0] - n_in :]
             episode_in = None if episode is None else episode[:, need[0] - n_in :]
             allowed = _band_keys(keys_in, episode_in, span)[:, n_in - n_out :]
-            attended = _local_attention(block.attn, block.ln_1(hidden), span, bias, allowed)
+            attended, k, v = _local_attention(block.attn, block.ln_1(hidden), span, bias, allowed)
+            if cache is not None:
+                cache.append((k[:, n_in - span :], v[:, n_in - span :], keys_in[:, n_in - span :]))
             hidden = hidden[:, n_in - n_out :] + attended
             hidden = hidden + block.mlp(block.ln_2(hidden))
         return self.ln_f(hidden)
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
-        """The last position's hidden state: the current step, having seen the whole window."""
+        """Features ``(B, F)`` of windows ``(B, frames, D)``: the last position's hidden state, the
+        current step having seen the whole window.
+
+        Also takes runs of consecutive decisions' windows ``(R, C, frames, D)`` (decision c + 1's
+        window is decision c's moved on by one step, or a new episode's) and returns their
+        features ``(R * C, F)``, the same as window by window, from one pass over each run's
+        ``frames - 1 + C`` steps instead of ``C`` passes over ``frames``.
+        """
+        if observations.dim() == 4:
+            steps, starts = runs_of_windows(observations)
+            features = self.forward_sequence(steps, starts, last=observations.shape[1])
+            return features.reshape(-1, features.shape[-1])
+        if self._stream is not None and not torch.is_grad_enabled():
+            return self._stream.features(self, observations.float())
         return self.forward_sequence(observations, last=1)[:, 0]
+
+    @contextlib.contextmanager
+    def streaming(self, cache: KVCache | None = None) -> Iterator[KVCache]:
+        """Inside this block, inference on a batch of windows (one per arena, as a rollout asks for
+        them) reuses the previous call's keys and values (a KV cache): an arena whose window is its
+        previous one moved on by one step costs one new position per layer, not a window's.
+
+        Each call checks, arena by arena, that the window really continues the previous one, and
+        recomputes the ones that do not (a new episode), so the features are the window pass's; a
+        batch of another size (say one terminal window) is computed plainly and leaves the cache
+        alone. Weights must not change while a cache is in use (a rollout does not train). Pass
+        ``cache`` to keep one across blocks (an agent acting decision by decision).
+        """
+        previous, self._stream = self._stream, cache or KVCache()
+        try:
+            yield self._stream
+        finally:
+            self._stream = previous
+
+    def forward_step(self, observations: torch.Tensor, cache: list) -> tuple[torch.Tensor, list]:
+        """Features ``(B, F)`` of the next step of B runs, given each run's new observation ``(B, D)``
+        and the ``cache`` of its previous steps (:meth:`forward_sequence`); and the cache moved on."""
+        hidden = self.embed(observations)[:, None]  # (B, 1, E)
+        moved = []
+        for block, bias, (k_old, v_old, key_old) in zip(self.blocks, self.distance_bias, cache, strict=True):
+            b, _, e = hidden.shape
+            attn = block.attn
+            q, k, v = (
+                part.view(b, 1, attn.num_heads, attn.head_dim)
+                for part in attn.c_attn(block.ln_1(hidden)).split(attn.split_size, dim=2)
+            )
+            keys, values = torch.cat([k_old, k], 1), torch.cat([v_old, v], 1)  # (B, span + 1, H, dim)
+            is_key = torch.cat([key_old, torch.ones(b, 1, dtype=torch.bool)], 1)
+            scores = torch.einsum("bhd,bwhd->bhw", q[:, 0], keys) * attn.scaling + bias.flip(-1)
+            scores = scores.masked_fill(~is_key[:, None, :], torch.finfo(scores.dtype).min)
+            out = torch.einsum("bhw,bwhd->bhd", torch.softmax(scores, dim=-1), values)
+            hidden = hidden + attn.c_proj(out.reshape(b, 1, e))
+            hidden = hidden + block.mlp(block.ln_2(hidden))
+            moved.append((keys[:, 1:], values[:, 1:], is_key[:, 1:]))
+        return self.ln_f(hidden)[:, 0], moved
+
+
+def runs_of_windows(windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The steps ``(R, frames - 1 + C, D)`` of runs of consecutive windows ``(R, C, frames, D)``, and
+    which of them start an episode: a decision whose window's previous slot is padding (zeros).
+
+    The first window supplies the ``frames - 1`` steps before the run; each window then adds its
+    current observation.
+    """
+    steps = torch.cat([windows[:, 0, :-1], windows[:, :, -1]], dim=1)
+    starts = torch.zeros(steps.shape[:2], dtype=torch.bool, device=windows.device)
+    context = windows.shape[2] - 1
+    starts[:, context:] = ~(windows[:, :, -2] != 0).any(-1) if context else True
+    return steps, starts
 
 
 def _band(x: torch.Tensor, span: int, fill: float | bool = 0) -> torch.Tensor:
@@ -173,6 +252,7 @@ def _local_attention(
     ``bias`` (heads, span + 1) added to the scores.
 
     Banded rather than a masked ``T x T`` product: a long run costs what its windows' last steps do.
+    Also returns the keys and values ``(B, T, H, dim)`` of all of ``x``.
     """
     b, t, _ = x.shape
     n = allowed.shape[1]
@@ -183,7 +263,42 @@ def _local_attention(
     scores = scores.masked_fill(~allowed[..., None], torch.finfo(scores.dtype).min)
     weights = torch.softmax(scores, dim=2)
     out = (weights[..., None] * values).sum(2)  # (B, n, H, dim)
-    return attn.c_proj(out.reshape(b, n, heads * dim))
+    return attn.c_proj(out.reshape(b, n, heads * dim)), k, v
+
+
+class KVCache:
+    """The KV cache of :meth:`GPT2Base.streaming`: the last windows, and each layer's keys, values and
+    key mask of their last ``span`` steps."""
+
+    def __init__(self):
+        self.windows: torch.Tensor | None = None
+        self.cache: list = []
+
+    def features(self, base: GPT2Base, windows: torch.Tensor) -> torch.Tensor:
+        """The last position's features of ``windows`` (B, frames, D), reusing the cache where it holds."""
+        cont = torch.zeros(len(windows), dtype=torch.bool)
+        if self.windows is not None:
+            if self.windows.shape != windows.shape:
+                return base.forward_sequence(windows, last=1)[:, 0]
+            cont = (windows[:, :-1] == self.windows[:, 1:]).flatten(1).all(1)
+        features = torch.empty(len(windows), base.features_dim)
+        cache = [[None] * 3 for _ in base.spans]
+        for rows, fresh in ((~cont).nonzero()[:, 0], True), (cont.nonzero()[:, 0], False):
+            if len(rows) == 0:
+                continue
+            if fresh:
+                part: list = []
+                features[rows] = base.forward_sequence(windows[rows], last=1, cache=part)[:, 0]
+            else:
+                old = [tuple(t[rows] for t in layer) for layer in self.cache]
+                features[rows], part = base.forward_step(windows[rows, -1], old)
+            for layer, new in zip(cache, part, strict=True):
+                for i, t in enumerate(new):
+                    if layer[i] is None:
+                        layer[i] = torch.empty((len(windows), *t.shape[1:]), dtype=t.dtype)
+                    layer[i][rows] = t
+        self.windows, self.cache = windows.clone(), [tuple(layer) for layer in cache]
+        return features
 
 
 def _flat_dim(space: spaces.Box) -> int:

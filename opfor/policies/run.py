@@ -267,6 +267,12 @@ def load_run(path: str | Path) -> Run:
     except (OSError, SafetensorError, RuntimeError) as exc:
         raise OpforError(f"{path / 'policy.safetensors'}: cannot load the weights: {exc}") from None
     missing = [k for k in missing if not k.startswith(_BASE_ALIASES)]
+    if any(k.startswith("features_extractor.transformer.") for k in unexpected):
+        raise OpforError(
+            f"{path}: a gpt2 policy of an earlier opfor (absolute positions over whole windows); "
+            "this version's gpt2 has relative positions and local attention, and cannot run it",
+            hint="clone the dataset again: 'opfor clone DATASET --policy gpt2 --out RUN'",
+        )
     if missing or unexpected:
         raise OpforError(
             f"{path / 'policy.safetensors'}: weights do not fit policy.json "

@@ -40,6 +40,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--gamma", "ppo.gamma"),
     ("--gae-lambda", "ppo.gae_lambda"),
     ("--target-kl", "ppo.target_kl"),
+    ("--run-steps", "ppo.run_steps"),
     ("--critic-warmup-steps", "critic_warmup.steps"),
     ("--critic-warmup-lr", "critic_warmup.learning_rate"),
     ("--bc-strength", "bc.strength"),

@@ -44,6 +44,12 @@ class PPOConfig:
         0.02, "stop an update's epochs once the approximate KL passes 1.5x this; 0: never", min=0.0
     )
     normalize_advantage: bool = field(True, "normalise advantages per minibatch")
+    run_steps: int = field(
+        32,
+        "gpt2: minibatches are runs of this many consecutive decisions of an arena, one causal pass "
+        "each; 0: SB3's decisions at random, a window each",
+        min=0,
+    )
 
 
 @dataclass(frozen=True)

@@ -57,6 +57,7 @@ def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
         # From scratch the policy is random: a critic trained for it alone would be wasted steps.
         critic_warmup_steps=0 if cfg.from_scratch else cfg.critic_warmup.steps,
         critic_warmup_lr=cfg.critic_warmup.learning_rate,
+        run_steps=p.run_steps,
     )
     if plan.source is not None:
         model.policy.load_state_dict(plan.source.policy.state_dict())

@@ -29,7 +29,9 @@ from torch.nn import functional as F
 from opfor.arena import ACTIONS
 from opfor.clone import Batch, WindowSource, batch_loss, epoch_batches
 from opfor.policies import OpforPolicy
+from opfor.policies.networks import GPT2Base
 from opfor.refinement.config import BCConfig
+from opfor.refinement.runs import RunsRolloutBuffer
 
 
 def bc_rows(source: WindowSource, rows: np.ndarray, actions: list[str], context: int = 0) -> np.ndarray:
@@ -133,8 +135,18 @@ class RefinePPO(PPO):
     """
 
     def __init__(
-        self, *args: Any, critic_warmup_steps: int = 0, critic_warmup_lr: float = 1e-3, **kwargs: Any
+        self,
+        *args: Any,
+        critic_warmup_steps: int = 0,
+        critic_warmup_lr: float = 1e-3,
+        run_steps: int = 0,
+        **kwargs: Any,
     ):
+        policy_config = kwargs.get("policy_kwargs", {}).get("policy_config", {})
+        if run_steps > 0 and policy_config.get("kind") == "gpt2":
+            # Minibatches of runs of consecutive decisions: one causal pass per run (opfor.refinement.runs).
+            kwargs["rollout_buffer_class"] = RunsRolloutBuffer
+            kwargs["rollout_buffer_kwargs"] = {"run_steps": run_steps}
         super().__init__(*args, **kwargs)
         self.critic_warmup_steps = critic_warmup_steps
         self.bc: BCRegulariser | None = None
@@ -143,6 +155,15 @@ class RefinePPO(PPO):
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "bc", "critic_optimizer"]
+
+    def collect_rollouts(self, *args: Any, **kwargs: Any) -> bool:
+        """SB3's rollout; a gpt2 policy keeps each arena's keys and values from decision to decision
+        (a KV cache, exact: :meth:`opfor.policies.networks.GPT2Base.streaming`)."""
+        base = self.policy.features_extractor
+        if not isinstance(base, GPT2Base):
+            return super().collect_rollouts(*args, **kwargs)
+        with base.streaming():
+            return super().collect_rollouts(*args, **kwargs)
 
     @property
     def warming_up(self) -> bool:

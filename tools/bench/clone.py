@@ -11,7 +11,10 @@ each is kept. Without ``--dataset`` it records ``--steps`` steps of the referenc
 into a temporary directory first. Prints one line
 ``clone threads=... <kind>_sps=... <kind>_bare_sps=... <kind>_ratio=... <kind>_epoch_s=...``:
 samples (labelled steps) per second of CPU time, the ratio of the two, and the CPU seconds an
-epoch of this dataset's train episodes takes at that rate (a 1M-step dataset has 900k). CPU time
+epoch of this dataset's train episodes takes at that rate (a 1M-step dataset has 900k). For
+``gpt2`` it also times the same loop with a window per label (``sequence_steps`` 1, what each
+label costs without runs of consecutive steps: ``gpt2_windows_sps``) and prints ``gpt2_runs_ratio``,
+runs over windows. CPU time
 (not wall) is timed so that other load on the machine barely moves the figures; with one thread
 it is the wall time of an idle machine.
 """
@@ -24,6 +27,7 @@ import itertools
 import statistics
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,7 +63,10 @@ def bench_kind(dataset, kind: str, batches: int, cfg: CloneConfig) -> dict[str, 
 
     def draw():
         rng = np.random.default_rng([cfg.seed, 0])
-        return itertools.islice(epoch_batches(source, train_rows, sequence, cfg.batch_size, rng), batches)
+        steps = cfg.sequence_steps
+        return itertools.islice(
+            epoch_batches(source, train_rows, sequence, cfg.batch_size, rng, steps), batches
+        )
 
     torch.manual_seed(cfg.seed)
     ours = build_policy(pcfg, dataset.observation_space, dataset.action_space)
@@ -105,13 +112,17 @@ def main() -> None:
             f"threads={args.threads}",
             f"train_steps={len(dataset.episode_rows(dataset.train_episodes))}",
         ]
+        runs = []
         for kind in KINDS:
-            for key, value in bench_kind(dataset, kind, args.batches, cfg).items():
-                fields.append(
-                    f"{kind.replace('-', '')}_{key}={value:.3g}"
-                    if key == "ratio"
-                    else f"{kind.replace('-', '')}_{key}={value:.0f}"
-                )
+            runs.append((kind.replace("-", ""), bench_kind(dataset, kind, args.batches, cfg)))
+        # gpt2 trained a window per label (one run of one step): what each label costs without runs.
+        windows = bench_kind(dataset, "gpt2", max(1, args.batches // 16), replace(cfg, sequence_steps=1))
+        gpt2 = dict(runs)["gpt2"]
+        runs.append(("gpt2_windows", {"sps": windows["sps"], "epoch_s": windows["epoch_s"]}))
+        runs.append(("gpt2_runs", {"ratio": gpt2["sps"] / windows["sps"]}))
+        for name, figures in runs:
+            for key, value in figures.items():
+                fields.append(f"{name}_{key}={value:.3g}" if key == "ratio" else f"{name}_{key}={value:.0f}")
     print("clone " + " ".join(fields))
 
 

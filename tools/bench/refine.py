@@ -9,8 +9,11 @@ DummyVecEnv, n_steps 256, batch 256, 4 epochs) and the same network: the ``mlp``
 :func:`opfor.policies.make_env` (the history wrapper included); the CartPole side is SB3's
 ``MlpPolicy`` with :class:`opfor.policies.networks.MlpBase` as its features extractor. torch
 runs on one thread. The two are timed alternately ``--repeats`` times and the best of each is
-kept, so load from other processes hits both alike. Prints one line:
-``refine cartpole_steps_per_s=... mlp_steps_per_s=... ratio=... mlp_fs_steps_per_s=... gpt2_steps_per_s=...``.
+kept, so load from other processes hits both alike. ``gpt2`` is timed the same way against itself
+with ``run_steps 0`` (SB3's minibatches of random decisions, a window each: the update before
+runs of consecutive decisions). Prints one line:
+``refine cartpole_steps_per_s=... mlp_steps_per_s=... ratio=... mlp_fs_steps_per_s=... gpt2_steps_per_s=...
+gpt2_windows_steps_per_s=... gpt2_ratio=...``.
 """
 
 from __future__ import annotations
@@ -63,11 +66,17 @@ def cartpole(envs: int) -> PPO:
     return PPO("MlpPolicy", vec, policy_kwargs=kwargs, **PPO_SETTINGS)
 
 
-def killbox(kind: str, envs: int) -> PPO:
+def killbox(kind: str, envs: int, run_steps: int = DEFAULTS.ppo.run_steps) -> PPO:
     """``opfor refine``'s PPO on the kill-box with a fresh ``kind`` policy."""
     cfg = PolicyConfig(kind=kind).resolved()
     vec = make_env(cfg, envs, seed=0)
-    return RefinePPO(OpforPolicy, vec, policy_kwargs={"policy_config": cfg.to_dict()}, **PPO_SETTINGS)
+    return RefinePPO(
+        OpforPolicy,
+        vec,
+        policy_kwargs={"policy_config": cfg.to_dict()},
+        run_steps=run_steps,
+        **PPO_SETTINGS,
+    )
 
 
 def main() -> None:
@@ -84,10 +93,14 @@ def main() -> None:
         cart.append(rate(cartpole(envs), args.steps))
         mlp.append(rate(killbox("mlp", envs), args.steps))
     mlp_fs = rate(killbox("mlp-fs", envs), args.steps)
-    gpt2 = rate(killbox("gpt2", envs), args.gpt2_steps)
+    gpt2, gpt2_windows = [], []
+    for _ in range(args.repeats):
+        gpt2.append(rate(killbox("gpt2", envs), args.gpt2_steps))
+        gpt2_windows.append(rate(killbox("gpt2", envs, run_steps=0), args.gpt2_steps))
     print(
         f"refine cartpole_steps_per_s={max(cart):.0f} mlp_steps_per_s={max(mlp):.0f} "
-        f"ratio={max(mlp) / max(cart):.2f} mlp_fs_steps_per_s={mlp_fs:.0f} gpt2_steps_per_s={gpt2:.0f}"
+        f"ratio={max(mlp) / max(cart):.2f} mlp_fs_steps_per_s={mlp_fs:.0f} gpt2_steps_per_s={max(gpt2):.0f} "
+        f"gpt2_windows_steps_per_s={max(gpt2_windows):.0f} gpt2_ratio={max(gpt2) / max(gpt2_windows):.2f}"
     )
 
 
