@@ -71,7 +71,7 @@ class BCConfig:
         0, "decisions over which strength falls linearly to 0; 0: constant strength", min=0
     )
     batch_size: int = field(
-        256, "labelled steps per BC minibatch (gpt2: batch_size // frames windows)", min=1
+        256, "labelled steps per BC minibatch (gpt2: batch_size // 64 runs of consecutive steps)", min=1
     )
     batches: int = field(0, "BC minibatches after each PPO update; 0: as many as PPO takes per epoch", min=0)
     dataset: str = field("", "dataset dir for the BC loss; empty: the clone's own (its run.json)")

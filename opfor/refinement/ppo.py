@@ -142,11 +142,14 @@ class RefinePPO(PPO):
         run_steps: int = 0,
         **kwargs: Any,
     ):
-        policy_config = kwargs.get("policy_kwargs", {}).get("policy_config", {})
-        if run_steps > 0 and policy_config.get("kind") == "gpt2":
-            # Minibatches of runs of consecutive decisions: one causal pass per run (opfor.refinement.runs).
-            kwargs["rollout_buffer_class"] = RunsRolloutBuffer
-            kwargs["rollout_buffer_kwargs"] = {"run_steps": run_steps}
+        policy_kwargs = kwargs.get("policy_kwargs") or {}
+        if policy_kwargs.get("policy_config", {}).get("kind") == "gpt2":
+            # SB3's Adam (eps 1e-5), fused: a quarter of the time of its per-tensor loop.
+            kwargs["policy_kwargs"] = {"optimizer_kwargs": {"eps": 1e-5, "fused": True}, **policy_kwargs}
+            if run_steps > 0:
+                # Minibatches of runs of consecutive decisions, one causal pass each (opfor.refinement.runs).
+                kwargs["rollout_buffer_class"] = RunsRolloutBuffer
+                kwargs["rollout_buffer_kwargs"] = {"run_steps": run_steps}
         super().__init__(*args, **kwargs)
         self.critic_warmup_steps = critic_warmup_steps
         self.bc: BCRegulariser | None = None
