@@ -182,12 +182,13 @@ def _from_opfor(path: Path, source: str, env: gym.Env | None) -> Demonstrations:
     action_space = ds.action_space
     if ds.kind != "demonstrations":
         # A kill-box recording of `opfor record`: its discrete actions through the shipped mapping.
-        from opfor.arena.continuous import KillBoxContinuousEnv, continuous_actions
+        from opfor.arena.continuous import action_space as continuous_space
+        from opfor.arena.continuous import continuous_actions
 
         if not isinstance(action_space, spaces.Discrete):
             raise _fail(source, "is a recording whose actions are not the kill-box's discrete ones")
         actions = continuous_actions(actions)
-        action_space = KillBoxContinuousEnv.ACTION_SPACE
+        action_space = continuous_space()
     return _finish(
         source,
         obs,
@@ -280,6 +281,9 @@ def load_demonstrations(source: str | Path, env: gym.Env | None = None) -> Demon
     from minari.dataset.minari_dataset import parse_dataset_id
     from minari.storage import get_dataset_path
 
+    from opfor.data.minari_export import absolute_minari_root
+
+    absolute_minari_root()
     try:
         parse_dataset_id(text)
         local = Path(get_dataset_path(text))
@@ -310,6 +314,18 @@ def _action_names(env: gym.Env) -> list[str]:
     return [f"a{i}" for i in range(env.action_space.shape[0])]
 
 
+def _arena_meta(env: gym.Env) -> dict[str, Any] | None:
+    """The kill-box arena's block of ``meta.json``, as a recording has it; None for other tasks."""
+    from opfor.arena import KillBoxEnv
+
+    inner = env.unwrapped
+    if not isinstance(inner, KillBoxEnv):
+        return None
+    from opfor.data.record import _resolve_arena
+
+    return _resolve_arena(inner.config, None)[1]
+
+
 def make_demonstrator(
     demonstrator: str, task: str, env: gym.Env, *, fps: float | None = None
 ) -> Demonstrator:
@@ -331,39 +347,21 @@ def make_demonstrator(
     return BehaviorDemonstrator(demonstrator, env)
 
 
-class _EpisodeBar:
-    """A rich progress bar of episodes with the running mean return, or nothing."""
+def _episode_bar(enabled: bool, total: int, done: int, title: str) -> tuple[Any, Any]:
+    """A rich progress bar of episodes with the running mean return (disabled: draws nothing)."""
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    def __init__(self, enabled: bool, total: int, done: int, title: str):
-        self.bar = None
-        if not enabled:
-            return
-        from rich.console import Console
-        from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
-
-        self.bar = Progress(
-            TextColumn("[bold]{task.description}"),
-            BarColumn(),
-            MofNCompleteColumn(),
-            TextColumn("{task.fields[note]}"),
-            TimeElapsedColumn(),
-            console=Console(stderr=True),
-        )
-        self.task = self.bar.add_task(title, total=total, completed=done, note="")
-
-    def episode(self, returns: list[float]) -> None:
-        """One more episode done."""
-        if self.bar is not None:
-            self.bar.update(self.task, advance=1, note=f"mean return {np.mean(returns):.1f}")
-
-    def __enter__(self) -> _EpisodeBar:
-        if self.bar is not None:
-            self.bar.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self.bar is not None:
-            self.bar.stop()
+    bar = Progress(
+        TextColumn("[bold]{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TextColumn("{task.fields[note]}"),
+        TimeElapsedColumn(),
+        console=Console(stderr=True),
+        disable=not enabled,
+    )
+    return bar, bar.add_task(title, total=total, completed=done, note="")
 
 
 def _command(task: str, out: Path, episodes: int, demonstrator: str, seed: int) -> str:
@@ -425,7 +423,7 @@ def record_demonstrations(
     if episodes < 1:
         raise OpforError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out)
-    env = make_task_env(task)
+    env = make_task_env(task, render_mode="rgb_array") if demonstrator == HUMAN else make_task_env(task)
     demo = None
     try:
         demo = make_demonstrator(demonstrator, task, env, fps=fps)
@@ -443,18 +441,19 @@ def record_demonstrations(
             shard_episodes=shard_episodes,
             command=_command(task, out, episodes, demonstrator, seed),
             behavior=getattr(demo, "behavior_meta", None),
-            arena=getattr(demo, "arena_meta", None),
+            arena=_arena_meta(env),
         )
         started = time.perf_counter()
         with EpisodeWriter(out, meta, resume=resume) as writer:
             first = writer.episodes_done
             returns: list[float] = []
-            with _EpisodeBar(progress, episodes, min(first, episodes), f"demonstrating {task}") as bar:
+            bar, bar_task = _episode_bar(progress, episodes, min(first, episodes), f"demonstrating {task}")
+            with bar:
                 for k in range(first, episodes):
                     columns = play_episode(env, demo, episode_seed(seed, k), k)
                     writer.add(columns)
                     returns.append(float(np.sum(columns["rewards"], dtype=np.float64)))
-                    bar.episode(returns)
+                    bar.update(bar_task, advance=1, note=f"mean return {np.mean(returns):.1f}")
             meta["timing"] = {
                 "wall_s": round(time.perf_counter() - started, 3),
                 "episodes_played": len(returns),

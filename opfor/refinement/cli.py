@@ -58,6 +58,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--stochastic-eval", "eval.deterministic"),
     ("--retain", "retain.rules"),
     ("--behavior", "retain.behavior"),
+    ("--rules", "retain.rules_files"),
     ("--retain-boost", "retain.boost"),
     ("--retain-penalty", "retain.penalty"),
     ("--from-scratch", "from_scratch"),
@@ -76,6 +77,7 @@ METAVARS = {
     "--dataset": "DIR",
     "--bc-action": "ACTION",
     "--behavior": "FILE",
+    "--rules": "FILE",
     "--policy": "KIND",
     "--arena": "FILE",
 }
