@@ -13,7 +13,9 @@ kept, so load from other processes hits both alike. ``gpt2`` is timed the same w
 with ``run_steps 0`` (SB3's minibatches of random decisions, a window each: the update before
 runs of consecutive decisions). Prints one line:
 ``refine cartpole_steps_per_s=... mlp_steps_per_s=... ratio=... mlp_fs_steps_per_s=... gpt2_steps_per_s=...
-gpt2_windows_steps_per_s=... gpt2_ratio=...``.
+gpt2_windows_steps_per_s=... gpt2_ratio=... gpt2_cpu_steps_per_s=...`` (the last per second of this
+process's CPU time: what an idle core would give, where the wall-clock rates of a busy machine
+are not).
 """
 
 from __future__ import annotations
@@ -44,12 +46,12 @@ PPO_SETTINGS = {
 }
 
 
-def rate(model: PPO, steps: int) -> float:
-    """Decisions per second of ``model.learn(steps)`` after one warm-up rollout."""
+def rate(model: PPO, steps: int, clock=time.perf_counter) -> float:
+    """Decisions per second of ``model.learn(steps)`` after one warm-up rollout (per ``clock`` second)."""
     model.learn(model.n_steps * model.n_envs)
-    t = time.perf_counter()
+    t = clock()
     model.learn(steps, reset_num_timesteps=False)
-    return (model.num_timesteps - model.n_steps * model.n_envs) / (time.perf_counter() - t)
+    return (model.num_timesteps - model.n_steps * model.n_envs) / (clock() - t)
 
 
 def cartpole(envs: int) -> PPO:
@@ -93,14 +95,16 @@ def main() -> None:
         cart.append(rate(cartpole(envs), args.steps))
         mlp.append(rate(killbox("mlp", envs), args.steps))
     mlp_fs = rate(killbox("mlp-fs", envs), args.steps)
-    gpt2, gpt2_windows = [], []
+    gpt2, gpt2_windows, gpt2_cpu = [], [], []
     for _ in range(args.repeats):
         gpt2.append(rate(killbox("gpt2", envs), args.gpt2_steps))
         gpt2_windows.append(rate(killbox("gpt2", envs, run_steps=0), args.gpt2_steps))
+        gpt2_cpu.append(rate(killbox("gpt2", envs), args.gpt2_steps, time.process_time))
     print(
         f"refine cartpole_steps_per_s={max(cart):.0f} mlp_steps_per_s={max(mlp):.0f} "
         f"ratio={max(mlp) / max(cart):.2f} mlp_fs_steps_per_s={mlp_fs:.0f} gpt2_steps_per_s={max(gpt2):.0f} "
-        f"gpt2_windows_steps_per_s={max(gpt2_windows):.0f} gpt2_ratio={max(gpt2) / max(gpt2_windows):.2f}"
+        f"gpt2_windows_steps_per_s={max(gpt2_windows):.0f} gpt2_ratio={max(gpt2) / max(gpt2_windows):.2f} "
+        f"gpt2_cpu_steps_per_s={max(gpt2_cpu):.0f}"
     )
 
 
