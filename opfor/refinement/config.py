@@ -44,6 +44,12 @@ class PPOConfig:
         0.02, "stop an update's epochs once the approximate KL passes 1.5x this; 0: never", min=0.0
     )
     normalize_advantage: bool = field(True, "normalise advantages per minibatch")
+    run_steps: int = field(
+        32,
+        "gpt2: minibatches are runs of this many consecutive decisions of an arena, one causal pass "
+        "each; 0: SB3's decisions at random, a window each",
+        min=0,
+    )
 
 
 @dataclass(frozen=True)
@@ -65,7 +71,7 @@ class BCConfig:
         0, "decisions over which strength falls linearly to 0; 0: constant strength", min=0
     )
     batch_size: int = field(
-        256, "labelled steps per BC minibatch (gpt2: batch_size // frames windows)", min=1
+        256, "labelled steps per BC minibatch (gpt2: batch_size // 64 runs of consecutive steps)", min=1
     )
     batches: int = field(0, "BC minibatches after each PPO update; 0: as many as PPO takes per epoch", min=0)
     dataset: str = field("", "dataset dir for the BC loss; empty: the clone's own (its run.json)")
