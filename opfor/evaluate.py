@@ -102,26 +102,9 @@ def explain_rollout(
 ) -> ExplainedRun:
     """Roll ``behavior`` out as :func:`rollout` does (the same episodes), explaining each decision;
     the first ``trace`` decisions are kept whole."""
-    explainer = Explainer(behavior)
-    tally = Tally(explainer.labels)
-    kept: list[tuple[int, Decision]] = []
-    episode = -1
-
-    class _Explained:
-        def reset(self) -> None:
-            nonlocal episode
-            episode += 1
-            explainer.reset()
-            tally.start_episode()
-
-        def act(self, obs: np.ndarray, percepts: list[float]) -> int:
-            action = explainer.act(percepts)
-            tally.add(explainer.last)
-            if len(kept) < trace:
-                kept.append((episode, explainer.last))
-            return action
-
-    return ExplainedRun(rollout(_Explained(), arena, episodes, seed), tally, kept)
+    explainer = Explainer(behavior, keep=trace)
+    results = rollout(BehaviorAgent(explainer), arena, episodes, seed)  # an Explainer acts as its behavior
+    return ExplainedRun(results, explainer.tally, explainer.kept)
 
 
 def summarize(results: list[EpisodeResult]) -> dict[str, float]:

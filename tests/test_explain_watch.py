@@ -270,3 +270,20 @@ def test_show_without_graphviz_says_how_to_install_it(monkeypatch, capsys):
     assert (
         code == 1 and "graphviz's 'dot', which is not installed" in err and "apt-get install graphviz" in err
     )
+
+
+def test_watch_warns_of_a_version_that_sits_on_default_action(tmp_path, arena):
+    from opfor.inspect.watch import Watch
+
+    lazy = tmp_path / "lazy.yaml"
+    lazy.write_text(
+        "kind: behavior_tree\ndefault_action: noop\nroot:\n  sequence: root\n  memory: false\n"
+        "  children:\n    - condition: ammo > 100\n    - action: fire\n"
+    )
+    err = io.StringIO()
+    watch = Watch(lazy, arena_path=arena, serve=False, save=tmp_path / "w.rrd", out=io.StringIO(), err=err)
+    try:
+        assert watch.poll() is not None
+    finally:
+        watch.close()
+    assert f"{lazy}:2:17: warning: no leaf acted at 100.0% of its 120 decisions" in err.getvalue()

@@ -124,12 +124,20 @@ def fresh_copy(behavior: Behavior) -> Behavior:
 
 
 class Explainer:
-    """Acts as ``behavior`` does, and keeps the explanation of the last decision in :attr:`last`."""
+    """Acts as ``behavior`` does, and keeps the explanation of the last decision in :attr:`last`.
 
-    def __init__(self, behavior: Behavior):
+    Every decision is also counted in :attr:`tally`, and the first ``keep`` are kept whole in
+    :attr:`kept` as ``(episode, decision)``.
+    """
+
+    def __init__(self, behavior: Behavior, keep: int = 0):
         self.behavior = fresh_copy(behavior)
         self.vocabulary = behavior.vocabulary
         self.labels = self.behavior.labels
+        self.tally = Tally(self.labels)
+        self.keep = keep
+        self.kept: list[tuple[int, Decision]] = []
+        self.episode = -1
         self._log: list[tuple[Check, bool]] = []
         self._fired: Check | None = None
         self._step = 0
@@ -187,6 +195,8 @@ class Explainer:
         """Start an episode."""
         self.behavior.reset()
         self._step = 0
+        self.episode += 1
+        self.tally.start_episode()
 
     def act(self, percepts: list[float]) -> int:
         """One decision of the behavior, explained in :attr:`last`."""
@@ -205,6 +215,9 @@ class Explainer:
         checks = list({check: held for check, held in self._log}.items())
         self.last = Decision(b.kind, self._step, before, b.label, action, self._fired, checks, values)
         self._step += 1
+        self.tally.add(self.last)
+        if len(self.kept) < self.keep:
+            self.kept.append((self.episode, self.last))
         return action
 
     @property

@@ -26,6 +26,7 @@ import rerun as rr
 
 from opfor.arena import VOCABULARY, ArenaConfig, load_arena
 from opfor.behavior import Behavior, load_behavior
+from opfor.behavior.explain import stuck_warning
 from opfor.errors import Diagnostic, OpforError
 from opfor.evaluate import EpisodeResult, summarize
 from opfor.inspect.blueprint import Pane, make_blueprint
@@ -199,6 +200,8 @@ class Watch:
             percepts=source.percepts,
         )
         results = play(source, arena, episode_plan([source], self.episodes, self.seed, None), logger)
+        if (stuck := stuck_warning(behavior, source.explainer.tally.decisions)) is not None:
+            print(stuck, file=self.err)
         version = Version(number, prefix, title, results)
         self.versions.append(version)
         # The last two versions side by side, on the same steps of the same seeds.
