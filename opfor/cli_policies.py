@@ -33,10 +33,16 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser("clone", help="behavior-clone a recorded dataset into an mlp, mlp-fs or gpt2 policy")
     p.add_argument("dataset", metavar="DATASET", help="a dataset dir made by 'opfor record'")
-    p.add_argument("--policy", choices=KINDS, default="mlp", help="policy kind (default mlp)")
+    p.add_argument("--policy", choices=KINDS, default=None, help="policy kind (default mlp)")
     p.add_argument("--out", required=True, metavar="RUN", help="run directory to write")
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        help="settings file whose policy and clone sections are used (e.g. a sweep report's best.yaml); "
+        "options override it",
+    )
     defaults = ", ".join(f"{k} {v}" for k, v in DEFAULT_FRAMES.items())
-    p.add_argument("--frames", type=int, default=0, help=f"window length / context (default: {defaults})")
+    p.add_argument("--frames", type=int, default=None, help=f"window length / context (default: {defaults})")
     _add_fields(p, CloneConfig, "training")
     _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
     add_arena_option(p)
@@ -76,19 +82,25 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tu
     for f in dataclasses.fields(cls):
         if f.name in skip:
             continue
+        # None: not given, so a --config file's value (or the field's default) stands.
         group.add_argument(
             "--" + f.name.replace("_", "-"),
             dest=f.name,
             type=hints[f.name],
-            default=f.default,
+            default=None,
             metavar=f.name.upper(),
             help=f"{f.metadata['doc']} (default {f.default})",
         )
 
 
-def _fields(args: argparse.Namespace, cls: type, **extra):
-    names = [f.name for f in dataclasses.fields(cls)]
-    return cls(**{n: getattr(args, n) for n in names if n not in extra}, **extra)
+def _fields(args: argparse.Namespace, cls: type, base: dict, **extra):
+    """``cls`` from its defaults, then ``base`` (a --config section), then the options given."""
+    values = dict(base)
+    for f in dataclasses.fields(cls):
+        given = extra.get(f.name, getattr(args, f.name, None))
+        if given is not None:
+            values[f.name] = given
+    return cls(**values)
 
 
 def cmd_clone(args: argparse.Namespace) -> int:
@@ -96,8 +108,13 @@ def cmd_clone(args: argparse.Namespace) -> int:
     from opfor.clone import CloneConfig, clone
     from opfor.policies import PolicyConfig
 
-    policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
-    config = _fields(args, CloneConfig)
+    policy_base, clone_base = {}, {}
+    if args.config:
+        from opfor.experiments.settings import load_clone_settings
+
+        policy_base, clone_base = load_clone_settings(args.config)
+    policy = _fields(args, PolicyConfig, policy_base, kind=args.policy, frames=args.frames)
+    config = _fields(args, CloneConfig, clone_base)
     arena = arena_from_args(args) if args.arena else None
     run = clone(
         args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress

@@ -209,6 +209,11 @@ def _check_bounds(obj: Any, prefix: str, diags: Diagnostics, where: Location | N
 def load_refine_config(path: str | Path) -> RefineConfig:
     """Read a refinement config YAML; unknown keys, wrong types and bad values are located errors."""
     node = load_yaml_file(path, "refinement config")
+    if isinstance(node.get("refine"), dict):
+        # A pipeline settings file (e.g. 'opfor sweep report''s best.yaml): its refine section.
+        from opfor.experiments.settings import load_settings_file
+
+        node = load_settings_file(path)["refine"]
     diags = Diagnostics()
     cfg = parse_dataclass(RefineConfig, node, diags)
     diags.raise_if_errors()
