@@ -1,13 +1,12 @@
 """Commands over many runs: ``opfor sweep``, ``opfor sweep report`` and ``opfor compare``.
 
 Thin: each parses its options and calls :mod:`opfor.experiments`. Torch runs on one thread in
-every worker (``OMP_NUM_THREADS=1`` is set for the workers a command starts).
+every worker (:mod:`opfor.threads`; ``OMP_NUM_THREADS`` is kept where it is set).
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 
 from opfor.errors import OpforError
 
@@ -69,13 +68,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_compare)
 
 
-def _one_thread() -> None:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-
-
 def cmd_sweep(args: argparse.Namespace) -> int:
     """``opfor sweep CONFIG`` or ``opfor sweep report STUDY``."""
-    _one_thread()
     if args.target == "report":
         return _report(args)
     if args.study_dir is not None:
@@ -140,7 +134,6 @@ def _report(args: argparse.Namespace) -> int:
 
 def cmd_compare(args: argparse.Namespace) -> int:
     """``opfor compare CONFIG --out DIR``."""
-    _one_thread()
     from opfor.experiments import compare
 
     results = compare(args.config, args.out, workers=args.workers, reps=args.reps)

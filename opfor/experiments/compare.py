@@ -130,7 +130,6 @@ def compare(
 
 
 def _run_unit_in_child(config_path: str, out: str, k: int, seed: int, method_name: str, key: str) -> str:
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
     config = load_experiment(config_path, expect="compare")
     method = next(m for m in config.methods if m.name == method_name)
     return _run_unit(config, Path(out), k, seed, method, key, lambda text: None)

@@ -1,7 +1,7 @@
 """One run of one method: record (cached), clone (cached), refine, and score on fixed episodes.
 
 Everything is done by the stages' own public functions -- :func:`opfor.data.record_dataset`,
-:func:`opfor.clone.clone`, :func:`opfor.refine.refine`, :func:`opfor.retention.evaluate_retention`
+:func:`opfor.clone.clone`, :func:`opfor.refinement.refine`, :func:`opfor.retention.evaluate_retention`
 -- so a sweep trial or a comparison run is exactly what a user gets from ``opfor record``,
 ``opfor clone``, ``opfor refine`` and ``opfor retention`` with the same settings.
 
@@ -113,7 +113,7 @@ def refine_config(exp: Experiment, method: Method, settings: Settings, workdir: 
 def ensure_refined(source, out: Path, cfg):
     """Refine ``source`` into ``out``: a finished run is reused, an interrupted one resumed."""
     from opfor.policies import load_run
-    from opfor.refine import refine
+    from opfor.refinement import refine
 
     if (out / "run.json").exists():
         return load_run(out)
@@ -155,9 +155,9 @@ def run_method(
     log=None,
 ) -> dict[str, Any]:
     """Train ``method`` with ``settings`` (what it trains) and score it on ``spec``; a JSON-ready record."""
-    import torch
+    from opfor.threads import use_torch_threads
 
-    torch.set_num_threads(1)
+    use_torch_threads()
     t0 = time.perf_counter()
     seconds: dict[str, float] = {}
     record: dict[str, Any] = {"method": method.name, "kind": method.kind}

@@ -329,12 +329,12 @@ def sweep(
 ) -> dict[str, Any]:
     """Run (or continue) a sweep until ``trials`` trials are counted; a summary of the study."""
     import optuna
-    import torch
 
     from opfor.retention import parse_retain
+    from opfor.threads import use_torch_threads
 
     optuna.logging.set_verbosity(optuna.logging.ERROR)
-    torch.set_num_threads(1)
+    use_torch_threads()
     if not isinstance(config, SweepConfig):
         config = load_experiment(config, expect="sweep")
     if objective:
@@ -393,8 +393,7 @@ def _start_workers(config, out, url, name, budget, workers, objective) -> list[s
         cmd += ["--storage", url, "--study", name, "--trials", str(budget), "--worker-index", str(i)]
         for text in objective or []:
             cmd += ["--objective", text]
-        env = os.environ | {"OMP_NUM_THREADS": "1"}
-        children.append(subprocess.Popen(cmd, env=env))
+        children.append(subprocess.Popen(cmd))
     return children
 
 
