@@ -139,12 +139,14 @@ def write_best(meta: dict[str, Any], best, out: Path) -> dict[str, str]:
         tree = set_dotted(tree, key, value)
     arena_node = load_yaml_text(yaml.safe_dump(meta["arena"]), "the study's arena")
     settings = build_settings(tree, arena_node, f"trial {best.number}")
-    stages = {"behavior": (), "ppo": ("arena", "refine"), "bc": ("arena", "policy", "clone")}
-    sections = stages.get(meta["method"]["kind"], ("arena", "record", "policy", "clone", "refine"))
+    from opfor.experiments.config import METHOD_KINDS
+
+    sections = METHOD_KINDS[meta["method"]["kind"]]
     base = build_settings({}, arena_node, "the study's arena").arena
     plain = settings_tree(settings, sections, base)
     paths = meta.get("paths", {})
     if meta["method"]["kind"] == "ppo":
+        # opfor refine --config reads these; a compare method (kind ppo) reads the policy section.
         plain["refine"]["from_scratch"] = True
         plain["refine"]["policy"] = to_plain(settings.policy)
         plain["refine"]["arena"] = (
