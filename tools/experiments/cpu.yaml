@@ -1,24 +1,28 @@
-# The paper's comparison sized for a 2-core CPU shared with other work: every method 5 times
-# (training seeds 0-4), one run at a time on one core, in at most 3 hours (measured figures in
-# docs/experiments.md and docs/results.md).
-#   opfor compare tools/experiments/cpu.yaml --out runs/compare-cpu      # rerun to continue
+# The paper's comparison sized for this 2-core CPU shared with other work: every method 5 times
+# (training seeds 0-4), one run at a time on one core (about 95 minutes of one idle core:
+# docs/experiments.md), tested on 20 episodes a run in both modes.
+#   opfor compare tools/experiments/cpu.yaml --out runs/compare-cpu      # rerun the same to continue
+# Smaller than docs/results.md's single-seed runs (1M steps, 10 epochs, 300k decisions): a
+# 200k-step recording, 3 epochs of cloning (gpt2: 2), 50k PPO decisions (gpt2: 20k).
 kind: compare
 behavior: behaviors/killbox_fsm.yaml
 arena: arenas/killbox.yaml
 runs: 5
 settings:
   record: {steps: 200000, seed: 0}
-  clone: {epochs: 4}
+  clone: {epochs: 3}
   refine:
-    steps: 60000
-    eval: {every: 20000, episodes: 10, final_episodes: 5, deterministic: false}
-test: {episodes: 30, seed: 0, modes: [argmax, sampled]}
+    steps: 50000
+    # Selection on validation seed 1000, sampled actions, as docs/results.md's ungated runs.
+    eval: {every: 25000, episodes: 10, final_episodes: 5, deterministic: false}
+test: {episodes: 20, seed: 0, modes: [argmax, sampled]}
 methods:
   - {name: FSM, kind: behavior}
   - name: MLP
     kind: ppo
     settings:
       policy: {kind: mlp}
+      # SB3's stock PPO settings, as docs/results.md's from-scratch row.
       refine: {ppo: {learning_rate: 3.0e-4, n_steps: 2048, batch_size: 64, n_epochs: 10, clip_range: 0.2, target_kl: 0.0}}
   - {name: MLP+BC, kind: bc+ppo, settings: {policy: {kind: mlp}}}
   - {name: MLP+BC+FS, kind: bc+ppo, settings: {policy: {kind: mlp-fs}}}
@@ -26,6 +30,7 @@ methods:
     kind: bc+ppo
     settings:
       policy: {kind: mlp-fs}
+      # docs/results.md's gated recipe: penalty 4 per broken rule, BC at half strength, argmax points.
       refine:
         eval: {deterministic: true}
         bc: {strength: 0.5}
@@ -34,4 +39,5 @@ methods:
     kind: bc+ppo
     settings:
       policy: {kind: gpt2}
-      refine: {steps: 30000}
+      clone: {epochs: 2}
+      refine: {steps: 20000, eval: {every: 10000, episodes: 5}}
