@@ -323,3 +323,40 @@ def test_shipped_experiment_files_load(monkeypatch):
     for f in files:
         config = load_experiment(f.relative_to(ROOT))
         assert config.path.name == f.name
+
+
+@pytest.mark.slow
+def test_interrupted_trial_is_lost_alone_and_its_point_tried_again(tmp_path, arena_file):
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from opfor.experiments import load_study
+
+    settings = dict(TINY, refine=dict(TINY["refine"], steps=4096, eval={"every": 4096, "episodes": 2}))
+    path = sweep_file(
+        tmp_path,
+        arena_file,
+        method={"name": "MLP", "kind": "ppo"},
+        settings=settings,
+        space={"refine.ppo.n_epochs": {"low": 1, "high": 3}},
+        trials=1,
+    )
+    out = tmp_path / "sw"
+    cmd = [sys.executable, "-m", "opfor.cli", "sweep", str(path), "--out", str(out)]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 120
+    while not (out / "trials" / "00000" / "refine" / "tb").exists():
+        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)  # a plain kill ends the trial as Ctrl-C does
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    first = load_study(out).trials[0]
+    assert first.state.name == "FAIL" and first.user_attrs["interrupted"] and "error" not in first.user_attrs
+    # The next run takes the interrupted point first and fills the budget of one trial.
+    assert main(["sweep", str(path), "--out", str(out)]) == 0
+    trials = load_study(out).trials
+    assert [t.state.name for t in trials] == ["FAIL", "COMPLETE"]
+    assert trials[1].params == first.params and trials[1].user_attrs["retry_of"] == 0
