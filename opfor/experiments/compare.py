@@ -233,6 +233,7 @@ def write_results(config: CompareConfig, out: Path, reps: int = BOOTSTRAP_REPS) 
 
     methods = collect(config, out)
     finished = [r for v in methods.values() for r in v["runs"]]
+    loads = [x for r in finished for x in r.get("load", [])]
     results = {
         "config": str(config.path),
         "behavior": str(config.behavior),
@@ -246,6 +247,8 @@ def write_results(config: CompareConfig, out: Path, reps: int = BOOTSTRAP_REPS) 
         "runs": {"finished": len(finished), "planned": len(config.methods) * len(config.seeds)},
         "seconds": {
             "runs": sum(r["seconds"]["total"] for r in finished),
+            "cpu": sum(r.get("cpu_seconds", {}).get("total", 0.0) for r in finished),
+            "load": [min(loads, default=None), max(loads, default=None)],
             "first_start": min((r["started"] for r in finished), default=None),
             "last_finish": max((r["finished"] for r in finished), default=None),
         },
@@ -269,12 +272,18 @@ def write_results(config: CompareConfig, out: Path, reps: int = BOOTSTRAP_REPS) 
 
 
 def _run_summary(r: dict[str, Any]) -> dict[str, Any]:
-    keep = ("seed", "run", "test_accuracy", "clone", "refine", "refine_selection", "seconds", "episodes")
+    keep = ("seed", "run", "test_accuracy", "clone", "refine", "refine_selection", "seconds", "cpu_seconds")
+    keep += ("load", "episodes")
     return {k: r[k] for k in keep if k in r} | {
         "scores": {
             mode: {"summary": s["summary"], "retention": s["retention"]} for mode, s in r["scores"].items()
         }
     }
+
+
+def _load(bounds: list[float | None]) -> str:
+    lo, hi = bounds
+    return "unknown" if lo is None else f"{lo:.1f}-{hi:.1f}"
 
 
 def _f(v: float | None, d: int = 2) -> str:
@@ -291,7 +300,8 @@ def results_markdown(res: dict[str, Any]) -> str:
         "run k of every "
         f"method tested on {t['episodes']} episodes of seed {t['seed']}+k. A run's score is its mean test "
         f"return; the statistics are over runs. {res['runs']['finished']} of {res['runs']['planned']} runs "
-        f"finished, {res['seconds']['runs'] / 3600:.2f} h of run time.",
+        f"finished, {res['seconds']['runs'] / 3600:.2f} h of run time ({res['seconds']['cpu'] / 3600:.2f} h "
+        f"of CPU; 1-minute load average {_load(res['seconds']['load'])} on this machine while they ran).",
         "",
         "Intervals are 95% stratified-bootstrap confidence intervals over runs (rliable). IQM: the "
         "interquartile mean. P(> behavior): the probability that a run of the method scores above a run "
@@ -341,9 +351,9 @@ def results_markdown(res: dict[str, Any]) -> str:
         "",
         "## Runs",
         "",
-        "| method | seed | " + " | ".join(f"{m} mean" for m in t["modes"]) + " | test acc. | s |",
+        "| method | seed | " + " | ".join(f"{m} mean" for m in t["modes"]) + " | test acc. | s | CPU s |",
     ]
-    lines.append("|---" * (4 + len(t["modes"])) + "|")
+    lines.append("|---" * (5 + len(t["modes"])) + "|")
     for name, v in res["methods"].items():
         for r in v["runs"]:
             cells = [_f(r["scores"][m]["summary"]["mean"]) for m in t["modes"]]
@@ -352,7 +362,7 @@ def results_markdown(res: dict[str, Any]) -> str:
                 f"| {name} | {r['seed']} | "
                 + " | ".join(cells)
                 + f" | {_f(None if acc is None else 100 * acc)} | "
-                f"{r['seconds']['total']:.0f} |"
+                f"{r['seconds']['total']:.0f} | {_f(r.get('cpu_seconds', {}).get('total'), 0)} |"
             )
         for f in v["failures"]:
             lines.append(f"| {name} | {f['seed']} | failed: {f['error'][:200]} |")

@@ -158,23 +158,26 @@ def run_method(
     from opfor.threads import use_torch_threads
 
     use_torch_threads()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     seconds: dict[str, float] = {}
-    record: dict[str, Any] = {"method": method.name, "kind": method.kind}
+    cpu: dict[str, float] = {}
+    # The CPU time says what a run costs on an idle core; wall time beside the load, what it took.
+    record: dict[str, Any] = {"method": method.name, "kind": method.kind, "load": [os.getloadavg()[0]]}
+    marks = {"t": t0, "c": c0}
 
-    def stage(name: str, t: float) -> None:
-        seconds[name] = time.perf_counter() - t
+    def stage(name: str) -> None:
+        now, c = time.perf_counter(), time.process_time()
+        seconds[name], cpu[name] = now - marks["t"], c - marks["c"]
+        marks.update(t=now, c=c)
         if log is not None:
-            log(f"{method.name}: {name} done in {seconds[name]:.0f} s")
+            log(f"{method.name}: {name} done in {seconds[name]:.0f} s ({cpu[name]:.0f} s of CPU)")
 
     source: Any = exp.behavior
     if method.kind in ("bc", "bc+ppo"):
-        t = time.perf_counter()
         ensure_dataset(exp, settings, cache)
-        stage("record", t)
-        t = time.perf_counter()
+        stage("record")
         cloned = ensure_clone(exp, settings, cache)
-        stage("clone", t)
+        stage("clone")
         record["clone"] = str(cloned.path)
         record["test_accuracy"] = cloned.metrics["test_accuracy"]
         record["test_accuracy_by_label"] = {
@@ -182,10 +185,9 @@ def run_method(
         }
         source = cloned.path
     if method.kind in ("ppo", "bc+ppo"):
-        t = time.perf_counter()
         cfg = refine_config(exp, method, settings, workdir)
         refined = ensure_refined(None if method.kind == "ppo" else source, workdir / "refine", cfg)
-        stage("refine", t)
+        stage("refine")
         m = refined.metrics
         record["refine"] = str(refined.path)
         record["refine_selection"] = {
@@ -193,11 +195,12 @@ def run_method(
         }
         record["refine_steps"] = m["steps"]
         source = refined.path
-    t = time.perf_counter()
     record["scores"] = score(source, exp, spec)
-    stage("evaluate", t)
+    stage("evaluate")
     seconds["total"] = time.perf_counter() - t0
-    record["seconds"] = seconds
+    cpu["total"] = time.process_time() - c0
+    record["load"].append(os.getloadavg()[0])
+    record["seconds"], record["cpu_seconds"] = seconds, cpu
     record["episodes"] = {"episodes": spec.episodes, "seed": spec.seed, "modes": list(spec.modes)}
     return record
 

@@ -291,6 +291,7 @@ class Worker:
             trial.set_user_attr("test_accuracy", record["test_accuracy"])
         for stage, s in record["seconds"].items():
             trial.set_user_attr("seconds" if stage == "total" else f"seconds_{stage}", s)
+        trial.set_user_attr("cpu_seconds", record["cpu_seconds"]["total"])
         feasible = True
         for rule, threshold in self.config.constraints:
             rate = scored["retention"].get(rule)
