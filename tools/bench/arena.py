@@ -22,7 +22,11 @@ from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed
 from opfor.behavior import load_behavior
 
 ROOT = Path(__file__).resolve().parents[2]
-BARE = ROOT.parent / "shared" / "bench" / "bare_pymunk.py"
+# ../shared/bench beside the checkout (a worktree one level deeper finds it one level up).
+BARE = next(
+    (p for p in (d / "shared" / "bench" / "bare_pymunk.py" for d in ROOT.parents[:2]) if p.exists()),
+    ROOT.parent / "shared" / "bench" / "bare_pymunk.py",
+)
 
 
 def bare_rate(steps: int, config: ArenaConfig) -> float:

@@ -40,7 +40,11 @@ from opfor.arena import ArenaConfig
 from opfor.data import load_dataset, record_dataset
 
 ROOT = Path(__file__).resolve().parents[2]
-BARE = ROOT.parent / "shared" / "bench" / "bare_pymunk.py"
+# ../shared/bench beside the checkout (a worktree one level deeper finds it one level up).
+BARE = next(
+    (p for p in (d / "shared" / "bench" / "bare_pymunk.py" for d in ROOT.parents[:2]) if p.exists()),
+    ROOT.parent / "shared" / "bench" / "bare_pymunk.py",
+)
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 # The reference recording's sha256 before the speed work (1M steps, seed 0, default arena).
 REFERENCE_SHA256 = "0c9f42818385270ed7fdc0504b6ef80fb93ced251028d0fce30955d78e3d40ff"
