@@ -11,6 +11,15 @@ window rule:
   actions), ``probs`` float32 ``(batch, actions)`` and ``value`` float32 ``(batch,)``.
 
 The file's metadata (``opfor.*`` keys) records frames, obs_dim, the action names and the rule.
+
+A ``gpt2`` policy also gets ``NAME.step.onnx`` beside ``NAME.onnx`` (named by the ``opfor.step``
+key): the same decision from the new observation and the agent's KV cache instead of its window
+(:class:`SteppingPolicy`), which :mod:`opfor.runtime` uses so that a frame costs one new position
+per layer rather than a window's. Inputs ``observation`` ``(batch, obs_dim)`` and, per layer
+``i``, ``past_key_i``/``past_value_i`` float32 ``(batch, span_i, heads, head_dim)`` and
+``past_mask_i`` bool ``(batch, span_i)``; outputs ``action``, ``probs``, ``value`` as above and
+``present_key_i``/``present_value_i``/``present_mask_i``, the cache moved on by this step. An
+episode starts from zeros and an all-false mask; the spans are in its ``opfor.cache`` key.
 """
 
 from __future__ import annotations
@@ -50,6 +59,67 @@ class ActingPolicy(nn.Module):
         return probs.argmax(dim=-1), probs, value
 
 
+class SteppingPolicy(nn.Module):
+    """A ``gpt2`` policy's decision from the new observation and its KV cache (``forward_step``)."""
+
+    def __init__(self, policy: OpforPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observation: torch.Tensor, *cache: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Greedy action, probabilities, value, and each layer's key, value and mask moved on by one step."""
+        layers = [tuple(cache[i : i + 3]) for i in range(0, len(cache), 3)]
+        features, moved = self.policy.features_extractor.forward_step(observation, layers)
+        latent_pi, latent_vf = self.policy.mlp_extractor(features)
+        probs = torch.softmax(self.policy.action_net(latent_pi), dim=-1)
+        value = self.policy.value_net(latent_vf).squeeze(-1)
+        return (probs.argmax(dim=-1), probs, value, *(t for layer in moved for t in layer))
+
+
+def cache_layout(policy: OpforPolicy) -> list[dict[str, int]]:
+    """Span, heads and head size of each layer's KV cache of a ``gpt2`` policy."""
+    base = policy.features_extractor
+    return [
+        {"span": span, "heads": block.attn.num_heads, "head_dim": block.attn.head_dim}
+        for span, block in zip(base.spans, base.blocks, strict=True)
+    ]
+
+
+def _export_step(run: Run, path: Path, meta: dict[str, str]) -> None:
+    import onnx
+
+    layout = cache_layout(run.policy)
+    obs_dim = run.policy.observation_space.shape[1]
+    example: list[torch.Tensor] = [torch.zeros(2, obs_dim)]
+    inputs, outputs = ["observation"], ["action", "probs", "value"]
+    for i, c in enumerate(layout):
+        kv = torch.zeros(2, c["span"], c["heads"], c["head_dim"])
+        example += [kv, kv.clone(), torch.zeros(2, c["span"], dtype=torch.bool)]
+        inputs += [f"past_key_{i}", f"past_value_{i}", f"past_mask_{i}"]
+        outputs += [f"present_key_{i}", f"present_value_{i}", f"present_mask_{i}"]
+    batch = torch.export.Dim("batch")
+    tmp = path.with_name(path.name + ".tmp")
+    with torch.no_grad(), _quiet_exporter():
+        program = torch.onnx.export(
+            SteppingPolicy(run.policy).eval(),
+            tuple(example),
+            input_names=inputs,
+            output_names=outputs,
+            dynamic_shapes=({0: batch}, tuple({0: batch} for _ in example[1:])),
+            opset_version=OPSET,
+            dynamo=True,
+            verbose=False,
+        )
+    program.save(str(tmp))
+    model = onnx.load(str(tmp))
+    for key, value in {**meta, "opfor.cache": json.dumps(layout)}.items():
+        entry = model.metadata_props.add()
+        entry.key, entry.value = key, value
+    onnx.checker.check_model(model)
+    onnx.save(model, str(tmp))
+    os.replace(tmp, path)
+
+
 def export_onnx(run: Run | str | Path, path: str | Path) -> Path:
     """Write the run's acting policy to ``path`` as ONNX (see the module docstring for its interface)."""
     import onnx
@@ -85,6 +155,10 @@ def export_onnx(run: Run | str | Path, path: str | Path) -> Path:
         "opfor.window": WINDOW_DOC,
         "opfor.policy": json.dumps(run.policy_config.to_dict()),
     }
+    if hasattr(run.policy.features_extractor, "forward_step"):
+        step = path.with_name(f"{path.stem}.step.onnx")
+        _export_step(run, step, meta)
+        meta["opfor.step"] = step.name
     for key, value in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
@@ -117,14 +191,17 @@ def onnx_actions(path: str | Path, windows: np.ndarray) -> np.ndarray:
 
 
 def check_export(run: Run, path: str | Path, steps: int, seed: int = 0) -> tuple[int, int]:
-    """Decisions of a ``steps``-long rollout (torch acting) at which onnxruntime picks torch's action."""
+    """Decisions of a ``steps``-long rollout (torch acting) at which onnxruntime picks torch's action
+    (from the window, and for ``gpt2`` also step by step from its KV cache, ``NAME.step.onnx``)."""
     from opfor.arena import KillBoxEnv, episode_seed
     from opfor.policies import HistoryWrapper
+    from opfor.runtime import PolicyRuntime
 
     env = HistoryWrapper(KillBoxEnv(config=run.arena), run.frames)
-    windows, actions = [], []
+    windows, actions, starts = [], [], []
     k = 0
     window, _ = env.reset(seed=episode_seed(seed, k))
+    starts.append(0)
     with torch.inference_mode():
         while len(windows) < steps:
             logits, _ = run.policy.logits_and_values(torch.from_numpy(window)[None])
@@ -135,5 +212,14 @@ def check_export(run: Run, path: str | Path, steps: int, seed: int = 0) -> tuple
             if terminated or truncated:
                 k += 1
                 window, _ = env.reset(seed=episode_seed(seed, k))
-    got = onnx_actions(path, np.stack(windows))
-    return int((got == np.array(actions)).sum()), len(actions)
+                starts.append(len(windows))
+    want = np.array(actions)
+    agree = onnx_actions(path, np.stack(windows)) == want
+    runtime = PolicyRuntime(path, max_agents=1)
+    if runtime.cached:
+        agent = runtime.add()
+        for t, w in enumerate(windows):
+            if t in starts:
+                runtime.reset(agent)
+            agree[t] &= runtime.act([agent], w[-1:])[0] == want[t]
+    return int(agree.sum()), len(actions)

@@ -88,16 +88,20 @@ def test_ring_windows_equal_stacked_windows():
             np.testing.assert_array_equal(got[j], want)
 
 
-@pytest.mark.parametrize("kind,int8", [(kind, False) for kind in KINDS] + [("mlp-fs", True)])
-def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, kind, int8):
+@pytest.mark.parametrize(
+    "kind,options",
+    [(kind, {}) for kind in KINDS] + [("mlp-fs", {"int8": True}), ("gpt2", {"cached": False})],
+)
+def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, kind, options):
     """Every episode of the dataset is one agent of the runtime, fed its recorded observations step
     by step; at each of 10,000 states onnxruntime picks the action torch picks on the window
-    gathered from the recorded rows (with ``int8``, after the float graph's second look at the
-    close calls)."""
+    gathered from the recorded rows: gpt2 from its KV cache (the step graph) and from its window,
+    mlp-fs in int8 after the float graph's second look at the close calls."""
     run, path = exported[kind]
     source = WindowSource(dataset, run.frames, 0.99)
     refs = dataset.episodes
-    runtime = PolicyRuntime(path, max_agents=len(refs), int8=int8)
+    runtime = PolicyRuntime(path, max_agents=len(refs), **options)
+    assert runtime.cached == (kind == "gpt2" and not options)
     ids = np.array([runtime.add() for _ in refs])
     got, want, rows = [], [], []
     for t in range(max(r.length for r in refs)):

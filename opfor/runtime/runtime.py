@@ -2,12 +2,14 @@
 
 The exported graph (:mod:`opfor.export`) is the whole decision, so a frame is: write each deciding
 agent's observation into its ring and gather its window into the batch (one compiled loop), run
-the graph once on the batch, read the actions. The session runs on one thread by default
-(:mod:`opfor.threads`): a game's frame has other work for the other cores, and small batches gain
-nothing from more.
+the graph once on the batch, read the actions. A ``gpt2`` export also has a step graph
+(``NAME.step.onnx``): there each agent's state is its KV cache instead of its window, and a frame
+feeds the new observation only, one new position per layer. The session runs on one thread by
+default (:mod:`opfor.threads`): a game's frame has other work for the other cores, and small
+batches gain nothing from more.
 
-``int8=True`` runs the graph's first matrix product, most of an ``mlp-fs`` decision, in 8-bit
-integers, and checks every decision: one whose two likeliest actions are closer than
+``int8=True`` runs the window graph's first matrix product, most of an ``mlp-fs`` decision, in
+8-bit integers, and checks every decision: one whose two likeliest actions are closer than
 ``int8_margin`` (in log-probability) is decided again by the float graph, so the actions stay the
 float policy's wherever the int8 error (below 0.1 on the reference ``mlp-fs``) cannot reach.
 """
@@ -18,6 +20,7 @@ import json
 import tempfile
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,11 +32,13 @@ from opfor.threads import onnx_session
 class PolicyRuntime:
     """An exported opfor policy (``opfor export RUN --onnx FILE``) acting for up to ``max_agents`` agents.
 
-    ``add()`` gives an agent id whose window starts empty; ``act(ids, observations)`` is one
+    ``add()`` gives an agent id whose history starts empty; ``act(ids, observations)`` is one
     decision for each listed agent, in one batch; ``reset(id)`` starts that agent's next episode
     (zeros before its next observation, as in training); ``remove(id)`` frees the id. Agents not
-    listed in a frame keep their windows as they were. After ``act``, :attr:`probs` and
+    listed in a frame keep their history as it was. After ``act``, :attr:`probs` and
     :attr:`values` hold the action distributions and value estimates of that batch, row for row.
+    ``cached`` (default: whenever the export has a step graph, i.e. ``gpt2``) keeps each agent's
+    KV cache instead of its window.
     """
 
     def __init__(
@@ -43,20 +48,13 @@ class PolicyRuntime:
         threads: int | None = None,
         int8: bool = False,
         int8_margin: float = 0.25,
+        cached: bool = True,
     ):
         path = Path(path)
-        if not path.is_file():
-            raise OpforError(
-                Diagnostic(Location(str(path)), "no such ONNX file"),
-                hint="write one with: opfor export RUN --onnx FILE",
-            )
         if max_agents < 1:
             raise ValueError(f"max_agents must be at least 1, got {max_agents}")
-        try:
-            self.session = onnx_session(str(path), threads)
-        except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
-            raise OpforError(Diagnostic(Location(str(path)), f"onnxruntime cannot load it: {exc}")) from None
-        meta = self.session.get_modelmeta().custom_metadata_map
+        window_graph = _session(path, threads)
+        meta = window_graph.get_modelmeta().custom_metadata_map
         if "opfor.frames" not in meta:
             raise OpforError(
                 Diagnostic(Location(str(path)), "not an opfor policy (no opfor.* metadata)"),
@@ -67,8 +65,7 @@ class PolicyRuntime:
         self.obs_dim = int(meta["opfor.obs_dim"])
         self.action_names: tuple[str, ...] = tuple(json.loads(meta["opfor.actions"]))
         self.policy_kind: str = json.loads(meta["opfor.policy"])["kind"]
-        self.ring = HistoryRing(max_agents, self.frames, self.obs_dim)
-        self._batch = np.zeros((max_agents, self.frames, self.obs_dim), np.float32)
+        self.cached = bool(cached and meta.get("opfor.step"))
         self._active = np.zeros(max_agents, np.bool_)
         self._free = list(range(max_agents - 1, -1, -1))
         self.probs = np.zeros((0, len(self.action_names)), np.float32)
@@ -77,14 +74,32 @@ class PolicyRuntime:
         self.checked = 0
         """How many decisions of the last ``act`` the float graph took again (``int8`` only)."""
         self._int8 = None
-        if int8:
-            options = self.session.get_session_options()
-            self._int8 = onnx_session(_int8_first_layer(path), options.intra_op_num_threads)
+        if self.cached:
+            if int8:
+                raise ValueError("int8 is for the window graph: pass cached=False to use it with gpt2")
+            self.session = _session(path.with_name(meta["opfor.step"]), threads)
+            layout = json.loads(self.session.get_modelmeta().custom_metadata_map["opfor.cache"])
+            # Per layer: keys, values (agents, span, heads, head_dim) and which of them are real.
+            self._cache = [
+                (
+                    np.zeros((max_agents, c["span"], c["heads"], c["head_dim"]), np.float32),
+                    np.zeros((max_agents, c["span"], c["heads"], c["head_dim"]), np.float32),
+                    np.zeros((max_agents, c["span"]), np.bool_),
+                )
+                for c in layout
+            ]
+        else:
+            self.session = window_graph
+            self.ring = HistoryRing(max_agents, self.frames, self.obs_dim)
+            self._batch = np.zeros((max_agents, self.frames, self.obs_dim), np.float32)
+            if int8:
+                threads_used = window_graph.get_session_options().intra_op_num_threads
+                self._int8 = onnx_session(_int8_first_layer(path), threads_used)
 
     @property
     def max_agents(self) -> int:
         """How many agents can be active at once."""
-        return self.ring.capacity
+        return len(self._active)
 
     @property
     def agents(self) -> np.ndarray:
@@ -92,12 +107,12 @@ class PolicyRuntime:
         return np.flatnonzero(self._active)
 
     def add(self) -> int:
-        """A new agent: its id, with an empty window."""
+        """A new agent: its id, with an empty history."""
         if not self._free:
             raise ValueError(f"all {self.max_agents} agents are in use; remove one or raise max_agents")
         agent = self._free.pop()
         self._active[agent] = True
-        self.ring.reset(agent)
+        self._clear(agent)
         return agent
 
     def remove(self, agent: int) -> None:
@@ -107,9 +122,9 @@ class PolicyRuntime:
         self._free.append(agent)
 
     def reset(self, agent: int) -> None:
-        """Start agent ``agent``'s next episode: its next observation is the first of its window."""
+        """Start agent ``agent``'s next episode: its next observation is the first of its history."""
         self._check(agent)
-        self.ring.reset(agent)
+        self._clear(agent)
 
     def act(
         self,
@@ -135,19 +150,7 @@ class PolicyRuntime:
             raise ValueError(f"agents {bad[:5]} are not active; add() them first")
         if n > 1 and len(np.unique(ids)) != n:
             raise ValueError("an agent is listed twice in one act(); one decision per agent per call")
-        windows = self.ring.push(ids, obs, self._batch)
-        if self._int8 is None:
-            actions, self.probs, self.values = self.session.run(None, {"window": windows})
-        else:
-            actions, self.probs, self.values = self._int8.run(None, {"window": windows})
-            top2 = np.partition(self.probs, -2, axis=1)[:, -2:]
-            with np.errstate(divide="ignore"):
-                close = np.flatnonzero(np.log(top2[:, 1]) - np.log(top2[:, 0]) < self.int8_margin)
-            self.checked = len(close)
-            if len(close):
-                again = self.session.run(None, {"window": windows[close]})
-                for out, fixed in zip((actions, self.probs, self.values), again, strict=True):
-                    out[close] = fixed
+        actions = self._step(ids, obs) if self.cached else self._window(ids, obs)
         if rng is None:
             return actions
         # Inverse-CDF sampling of each row's distribution, all rows at once.
@@ -155,9 +158,62 @@ class PolicyRuntime:
         u = rng.random(n) * cdf[:, -1]
         return np.minimum((cdf <= u[:, None]).sum(axis=1), len(self.action_names) - 1).astype(np.int64)
 
+    def _window(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        windows = self.ring.push(ids, obs, self._batch)
+        if self._int8 is None:
+            actions, self.probs, self.values = self.session.run(None, {"window": windows})
+            return actions
+        actions, self.probs, self.values = self._int8.run(None, {"window": windows})
+        top2 = np.partition(self.probs, -2, axis=1)[:, -2:]
+        with np.errstate(divide="ignore"):
+            close = np.flatnonzero(np.log(top2[:, 1]) - np.log(top2[:, 0]) < self.int8_margin)
+        self.checked = len(close)
+        if len(close):
+            again = self.session.run(None, {"window": windows[close]})
+            for out, fixed in zip((actions, self.probs, self.values), again, strict=True):
+                out[close] = fixed
+        return actions
+
+    def _step(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        # Agents 0..n-1 in order (every agent deciding every frame) read and write their caches in
+        # place; any other set is gathered and scattered back.
+        first = int(ids[0])
+        in_order = np.array_equal(ids, first + np.arange(len(ids)))
+        rows: Any = slice(first, first + len(ids)) if in_order else ids
+        feeds = {"observation": obs}
+        for i, layer in enumerate(self._cache):
+            for name, part in zip(("past_key", "past_value", "past_mask"), layer, strict=True):
+                feeds[f"{name}_{i}"] = part[rows]
+        out = self.session.run(None, feeds)
+        actions, self.probs, self.values = out[:3]
+        for i, layer in enumerate(self._cache):
+            for j, part in enumerate(layer):
+                part[rows] = out[3 + 3 * i + j]
+        return actions
+
+    def _clear(self, agent: int) -> None:
+        if self.cached:
+            for layer in self._cache:
+                for part in layer:
+                    part[agent] = 0
+        else:
+            self.ring.reset(agent)
+
     def _check(self, agent: int) -> None:
         if not (0 <= agent < self.max_agents and self._active[agent]):
             raise ValueError(f"agent {agent} is not active")
+
+
+def _session(path: Path, threads: int | None) -> Any:
+    if not path.is_file():
+        raise OpforError(
+            Diagnostic(Location(str(path)), "no such ONNX file"),
+            hint="write one with: opfor export RUN --onnx FILE",
+        )
+    try:
+        return onnx_session(str(path), threads)
+    except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
+        raise OpforError(Diagnostic(Location(str(path)), f"onnxruntime cannot load it: {exc}")) from None
 
 
 def _int8_first_layer(path: Path) -> bytes:

@@ -2,16 +2,21 @@
 
     python tools/bench/inference.py [--agents 1,16,64,256] [--kinds mlp,mlp-fs,gpt2] [--seconds 0.5]
 
-Exports a default-size policy of each kind (fresh weights: the cost does not depend on them),
-pins this process to one core, and times one frame of :class:`opfor.runtime.PolicyRuntime` for N
-agents (ring writes, window gathering, one onnxruntime call on one thread) on observations of
-the kill-box. In the same command, for each kind and N, the baseline is what ``opfor eval`` does
-per agent: ``PolicyAgent.act`` (torch, one thread) once for each of the N agents. Every frame is
-timed alone; ``_us`` is the median frame, ``_min_us`` the fastest (other jobs' time slices land
-in few frames, so both hold on a busy machine better than a block's mean). Prints one line
-``inference KIND_N_us=... KIND_N_min_us=... KIND_N_agent_us=... KIND_N_speedup=... ...``
-(``mlpfs`` for ``mlp-fs``; speedup = the per-agent baseline's median over the runtime's), then
-the machine's load.
+Exports a default-size policy of each kind, pins this process to one core, and times one frame
+of :class:`opfor.runtime.PolicyRuntime` for N agents (ring writes, window gathering, one
+onnxruntime call on one thread; gpt2 from each agent's KV cache), each agent playing its own
+recorded episode of the reference machine (a fresh 50k-step recording), and beside it
+``mlpfs_int8`` (``int8=True``; ``_checked``: the share of decisions the float graph took again)
+and ``gpt2_window`` (``cached=False``). How many decisions int8 leaves to the float graph depends
+on how sure the policy is, so ``mlp-fs`` is cloned for two epochs on that recording first; the
+other kinds' costs do not depend on their weights, which are fresh. In the same command, for
+each kind and N, the baseline is what ``opfor eval`` does per agent: ``PolicyAgent.act`` (torch,
+one thread) once for each of the N agents.
+Every frame is timed alone; ``_us`` is the median frame, ``_min_us`` the fastest (other jobs'
+time slices land in few frames, so both hold on a busy machine better than a block's mean).
+Prints one line ``inference KIND_N_agent_us=... KIND_N_us=... KIND_N_min_us=...
+KIND_N_speedup=... ...`` (``mlpfs`` for ``mlp-fs``; speedup = the per-agent baseline's median
+over the runtime's), then the machine's load.
 """
 
 from __future__ import annotations
@@ -26,24 +31,29 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from opfor.arena import ArenaConfig, KillBoxEnv, episode_seed
+from opfor.arena import ArenaConfig, KillBoxEnv
+from opfor.clone import CloneConfig, clone
+from opfor.data import load_dataset, record_dataset
 from opfor.export import export_onnx
 from opfor.policies import PolicyAgent, PolicyConfig, build_policy, save_run
 from opfor.runtime import PolicyRuntime
 
+FSM = Path(__file__).resolve().parents[2] / "behaviors" / "killbox_fsm.yaml"
+FRAMES = 200  # consecutive recorded steps each agent plays, then again from the first
+# Beside each kind's default runtime: mlp-fs in checked int8, gpt2 from its window instead of its KV cache.
+VARIANTS = {
+    "mlp-fs": [("", {}), ("_int8", {"int8": True})],
+    "gpt2": [("", {}), ("_window", {"cached": False})],
+}
 
-def observations(count: int) -> np.ndarray:
-    """``count`` kill-box observations of random play (what agents' sensors return)."""
-    env = KillBoxEnv(ArenaConfig())
-    rng = np.random.default_rng(0)
-    obs, _ = env.reset(seed=episode_seed(0, 0))
-    out = []
-    for _ in range(count):
-        out.append(obs)
-        obs, _, terminated, truncated, _ = env.step(int(rng.integers(7)))
-        if terminated or truncated:
-            obs, _ = env.reset(seed=episode_seed(0, len(out)))
-    return np.stack(out)
+
+def episode_frames(dataset, agents: int, frames: int) -> np.ndarray:
+    """Observations ``(frames, agents, obs_dim)``: agent j plays ``frames`` consecutive recorded steps
+    of episode ``j mod E`` (from step ``200 * (j // E)``), so each one's history is a real one."""
+    refs = dataset.episodes
+    starts = [dataset.offsets[refs[j % len(refs)].shard] + refs[j % len(refs)].start for j in range(agents)]
+    rows = np.array(starts) + 200 * (np.arange(agents) // len(refs))
+    return np.stack([dataset.take("obs", rows + f) for f in range(frames)])
 
 
 def frame_us(frame: Callable[[], object], seconds: float) -> tuple[float, float]:
@@ -73,48 +83,47 @@ def main() -> None:
     os.sched_setaffinity(0, {core})
     torch.set_num_threads(1)
     env = KillBoxEnv(ArenaConfig())
-    pool = observations(max(counts) * 8)
     fields: list[str] = []
     with tempfile.TemporaryDirectory() as tmp:
+        data = load_dataset(record_dataset(FSM, Path(tmp) / "data", steps=50_000, workers=1, progress=False))
+        pool = episode_frames(data, max(counts), FRAMES)
         for kind in args.kinds.split(","):
-            torch.manual_seed(0)
-            net = build_policy(PolicyConfig(kind=kind), env.observation_space, env.action_space)
-            run = save_run(Path(tmp) / kind, net, ArenaConfig(), config={}, metrics={})
-            runtime = PolicyRuntime(export_onnx(run, Path(tmp) / f"{kind}.onnx"), max_agents=max(counts))
+            if kind == "mlp-fs":
+                config = CloneConfig(epochs=2, eval_steps=1000)
+                run = clone(data, Path(tmp) / kind, PolicyConfig(kind=kind), config, progress=False)
+            else:
+                torch.manual_seed(0)
+                net = build_policy(PolicyConfig(kind=kind), env.observation_space, env.action_space)
+                run = save_run(Path(tmp) / kind, net, ArenaConfig(), config={}, metrics={})
+            path = export_onnx(run, Path(tmp) / f"{kind}.onnx")
             name = kind.replace("-", "")
             for n in counts:
-                ids = np.array([runtime.add() for _ in range(n)])
-                agents = [PolicyAgent(run) for _ in range(n)]
                 tick = iter(range(1 << 62))
-
-                def runtime_frame(runtime=runtime, ids=ids, n=n, tick=tick):
-                    t = next(tick) % 8
-                    return runtime.act(ids, pool[t * n : (t + 1) * n])
+                agents = [PolicyAgent(run) for _ in range(n)]
 
                 def agent_frame(agents=agents, n=n, tick=tick):
-                    t = next(tick) % 8
-                    return [a.act(o) for a, o in zip(agents, pool[t * n : (t + 1) * n], strict=True)]
+                    t = next(tick)
+                    return [a.act(o) for a, o in zip(agents, pool[t % FRAMES, :n], strict=True)]
 
-                us, fastest = frame_us(runtime_frame, args.seconds)
                 base, _ = frame_us(agent_frame, args.seconds)
-                fields += [f"{name}_{n}_us={us:.0f}", f"{name}_{n}_min_us={fastest:.0f}"]
-                fields += [f"{name}_{n}_agent_us={base:.0f}", f"{name}_{n}_speedup={base / us:.1f}"]
-                if kind == "mlp-fs":
-                    fast = PolicyRuntime(runtime.path, max_agents=n, int8=True)
-                    fast_ids = np.array([fast.add() for _ in range(n)])
-                    checked = []
+                fields.append(f"{name}_{n}_agent_us={base:.0f}")
+                for label, options in VARIANTS.get(kind, [("", {})]):
+                    runtime = PolicyRuntime(path, max_agents=n, **options)
+                    ids = np.array([runtime.add() for _ in range(n)])
+                    checked: list[float] = []
 
-                    def int8_frame(fast=fast, ids=fast_ids, n=n, tick=tick, checked=checked):
-                        t = next(tick) % 8
-                        out = fast.act(ids, pool[t * n : (t + 1) * n])
-                        checked.append(fast.checked / n)
-                        return out
+                    def runtime_frame(runtime=runtime, ids=ids, n=n, tick=tick, checked=checked):
+                        t = next(tick)
+                        actions = runtime.act(ids, pool[t % FRAMES, :n])
+                        checked.append(runtime.checked / n)
+                        return actions
 
-                    us8, fastest8 = frame_us(int8_frame, args.seconds)
-                    fields += [f"{name}_{n}_int8_us={us8:.0f}", f"{name}_{n}_int8_min_us={fastest8:.0f}"]
-                    fields.append(f"{name}_{n}_int8_checked={np.mean(checked):.3f}")
-                for a in ids:
-                    runtime.remove(int(a))
+                    us, fastest = frame_us(runtime_frame, args.seconds)
+                    key = f"{name}{label}_{n}"
+                    fields += [f"{key}_us={us:.0f}", f"{key}_min_us={fastest:.0f}"]
+                    fields.append(f"{key}_speedup={base / us:.1f}")
+                    if options.get("int8"):
+                        fields.append(f"{key}_checked={np.mean(checked):.3f}")
     print(f"inference core={core} " + " ".join(fields) + f" load1={os.getloadavg()[0]:.1f}")
 
 
