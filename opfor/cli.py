@@ -27,6 +27,7 @@ COMMAND_MODULES: dict[str, tuple[str, ...]] = {
     "opfor.cli_refine": ("refine",),
     "opfor.cli_retention": ("retention",),
     "opfor.cli_inspect": ("inspect",),
+    "opfor.cli_col": ("col",),
 }
 
 EXIT_OK, EXIT_USER_ERROR, EXIT_INTERNAL, EXIT_INTERRUPTED = 0, 1, 2, 130

@@ -42,6 +42,10 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Log the sources, print each one's episode table, and say where the recording went."""
+    from opfor.col.run import inspect_command, is_col_run
+
+    if is_col_run(args.source):  # a Cycle-of-Learning run: trajectory, actions and Q(s, pi(s))
+        return inspect_command(args)
     from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
 
     warnings: list[Diagnostic] = []

@@ -161,6 +161,10 @@ def eval_source(
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Score a run or a behavior and print the per-episode table and the Table-2 summary."""
+    from opfor.col.run import eval_command, is_col_run  # a Cycle-of-Learning run scores in its own task
+
+    if is_col_run(args.source):
+        return eval_command(args.source, args.episodes, args.seed, not args.stochastic, args.json)
     results, title = eval_source(args.source, args.episodes, args.seed, args.arena, not args.stochastic)
     print_results(results, title, as_json=args.json)
     return 0

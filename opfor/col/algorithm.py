@@ -1,0 +1,409 @@
+"""Cycle-of-Learning (Goecks et al., AAMAS 2020) as a stable-baselines3 off-policy algorithm.
+
+The combined loss of the paper, on a batch whose first ``n_e`` rows come from the expert memory:
+
+    L = λ_BC·L_BC + λ_A·L_A + λ_Q·L_Q1 + λ_L2·(L2(actor) + L2(critic))
+    L_BC  = mean over the expert rows and action dimensions of (π(s) − a)²
+    L_A   = −mean over the batch of Q(s, π(s))
+    L_Q1  = mean over the batch of (Q(s, a) − y)²,  y = r + γ·(1 − terminated)·Q'(s', π'(s'))
+    L2(θ) = ½·Σ w² over the weight matrices (TensorFlow's l2_loss, as in the authors' code)
+
+The actor descends the terms that depend on it (L_BC, L_A, its L2) and the critic the others
+(L_Q1, its L2): L_A's gradient does not reach the critic, as in the authors' DDPG subclass. Both
+take one step from the same parameters, then the target networks move by Polyak averaging (τ).
+
+Pre-training runs ``pretrain_steps`` updates of the same loss on expert batches only; online,
+every ``train_freq`` environment steps bring ``gradient_steps`` updates on batches of exactly
+``expert_fraction·batch_size`` expert rows and the rest from the FIFO agent memory
+(:mod:`opfor.col.buffers`). Every default below is the paper's (its appendix and the released
+code, ``viniciusguigo/complete_col``); ``docs/col.md`` lists where each comes from.
+
+The same class, with other settings, is each of the paper's ablations and baselines
+(:mod:`opfor.col.methods`): ``col-pt`` (no pre-training), ``col-bc`` (λ_BC = 0), ``col+per``
+(prioritised replay over both memories instead of the fixed ratio), ``ddpg`` (no demonstrations),
+``bc`` and ``bc+ddpg`` (``pretrain_loss="bc"``), and ``td3+bc`` (twin critics, target smoothing,
+delayed actor, ``q_normalized_alpha``: the actor's Q term scaled by α / mean|Q|).
+
+An intervener (:class:`opfor.col.intervention.Intervener`) can take over any step of the
+agent's rollouts; what it did goes to the expert memory.
+"""
+
+from __future__ import annotations
+
+import time
+from typing import TYPE_CHECKING, Any, ClassVar, Literal, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.noise import NormalActionNoise
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.td3.policies import TD3Policy
+
+from opfor.col.base import DemoOffPolicyAlgorithm, frozen_forward
+from opfor.col.buffers import Batch
+
+if TYPE_CHECKING:
+    from opfor.col.demos import Demonstrations
+
+SelfCoL = TypeVar("SelfCoL", bound="CoL")
+
+PretrainLoss = Literal["combined", "bc"]
+
+
+def weight_matrices(module: th.nn.Module) -> list[th.Tensor]:
+    """The module's weight matrices: what L2 regularises (not biases or LayerNorm gains)."""
+    return [p for p in module.parameters() if p.dim() > 1]
+
+
+def l2_of(weights: list[th.Tensor]) -> th.Tensor:
+    """½·Σw² over weight matrices (TensorFlow's l2_loss)."""
+    return 0.5 * th.stack([(w * w).sum() for w in weights]).sum()
+
+
+def default_policy_kwargs() -> dict[str, Any]:
+    """The paper's networks: actor and critic of 3 hidden layers of 128 ELU units, no shared extractor."""
+    return {"net_arch": [128, 128, 128], "activation_fn": th.nn.ELU, "share_features_extractor": False}
+
+
+class CoL(DemoOffPolicyAlgorithm):
+    """Cycle-of-Learning: a DDPG actor-critic trained on the combined BC + Q-learning loss.
+
+    :param policy: ``"MlpPolicy"`` (SB3's ``TD3Policy``) or a ``TD3Policy`` subclass
+    :param env: the environment (a Box action space)
+    :param demonstrations: the expert memory's first contents (:class:`~opfor.col.demos.Demonstrations`)
+    :param actor_lr: Adam learning rate of the actor (paper 1e-3)
+    :param critic_lr: Adam learning rate of the critic (paper 1e-4)
+    :param buffer_size: capacity of the FIFO agent memory (paper 5e5)
+    :param intervention_capacity: expert-memory rows kept for interventions beside the demonstrations
+    :param learning_starts: agent steps before the first online update
+    :param batch_size: rows per update (paper 512)
+    :param expert_fraction: share of each online batch from the expert memory (paper 0.25: 128 of 512)
+    :param tau: Polyak coefficient of the target networks (paper 1e-3)
+    :param gamma: discount (paper 0.99)
+    :param train_freq: environment steps between bursts of updates (paper 100)
+    :param gradient_steps: updates per burst (paper 50: 50 per 100 steps)
+    :param action_noise_sigma: std of the Gaussian exploration noise on the [-1, 1] actions (paper 0.25)
+    :param lambda_bc: weight of the BC loss (paper 1)
+    :param lambda_a: weight of the actor's Q loss (paper 1)
+    :param lambda_q: weight of the critic's 1-step TD loss (paper 1)
+    :param lambda_l2: weight of the L2 regularisation of both networks (paper 1e-5)
+    :param pretrain_steps: updates on expert data before any rollout (paper 2e4)
+    :param pretrain_loss: ``"combined"`` (the paper's) or ``"bc"`` (only λ_BC·L_BC: the BC baselines)
+    :param n_critics: 1 (DDPG, CoL) or 2 (TD3's clipped double Q)
+    :param policy_delay: critic updates per actor and target update (1; TD3 2)
+    :param target_policy_noise: std of TD3's target smoothing noise (0: none)
+    :param target_noise_clip: clip of that noise
+    :param q_normalized_alpha: TD3+BC's α: the Q term is scaled by α / mean|Q| (None: unscaled)
+    :param bc_all_rows: the BC loss over every row of the batch (TD3+BC) instead of the expert rows
+    :param prioritized: prioritised replay over both memories instead of the fixed ratio
+    :param per_alpha: priority exponent (0.6)
+    :param per_beta0: initial importance-sampling exponent, annealed to 1 over the run (0.4)
+    :param per_eps: priority added to |TD error| (1e-6)
+    :param per_expert_bonus: extra priority of expert rows (DDPGfD's ε_D; 0: none)
+    :param random_warmup: act uniformly at random for the first ``learning_starts`` steps (SB3's warm-up)
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": TD3Policy}
+    policy: TD3Policy
+
+    def __init__(
+        self,
+        policy: str | type[TD3Policy],
+        env: GymEnv | str | None,
+        demonstrations: Demonstrations | None = None,
+        *,
+        actor_lr: float = 1e-3,
+        critic_lr: float = 1e-4,
+        buffer_size: int = 500_000,
+        intervention_capacity: int = 100_000,
+        learning_starts: int = 100,
+        batch_size: int = 512,
+        expert_fraction: float = 0.25,
+        tau: float = 1e-3,
+        gamma: float = 0.99,
+        train_freq: int | tuple[int, str] = 100,
+        gradient_steps: int = 50,
+        action_noise_sigma: float = 0.25,
+        lambda_bc: float = 1.0,
+        lambda_a: float = 1.0,
+        lambda_q: float = 1.0,
+        lambda_l2: float = 1e-5,
+        pretrain_steps: int = 20_000,
+        pretrain_loss: PretrainLoss = "combined",
+        n_critics: int = 1,
+        policy_delay: int = 1,
+        target_policy_noise: float = 0.0,
+        target_noise_clip: float = 0.5,
+        q_normalized_alpha: float | None = None,
+        bc_all_rows: bool = False,
+        prioritized: bool = False,
+        per_alpha: float = 0.6,
+        per_beta0: float = 0.4,
+        per_eps: float = 1e-6,
+        per_expert_bonus: float = 0.0,
+        random_warmup: bool = False,
+        policy_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ):
+        policy_kwargs = {**default_policy_kwargs(), "n_critics": n_critics, **(policy_kwargs or {})}
+        super().__init__(
+            policy,
+            env,  # type: ignore[arg-type]
+            actor_lr,
+            buffer_size,
+            learning_starts,
+            batch_size,
+            tau,
+            gamma,
+            train_freq,
+            gradient_steps,
+            action_noise=None,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+            support_multi_env=False,
+        )
+        self.actor_lr, self.critic_lr = actor_lr, critic_lr
+        self.intervention_capacity = intervention_capacity
+        self.expert_fraction = expert_fraction
+        self.action_noise_sigma = action_noise_sigma
+        self.lambda_bc, self.lambda_a, self.lambda_q, self.lambda_l2 = (
+            lambda_bc,
+            lambda_a,
+            lambda_q,
+            lambda_l2,
+        )
+        self.pretrain_steps, self.pretrain_loss = pretrain_steps, pretrain_loss
+        self.n_critics, self.policy_delay = n_critics, policy_delay
+        self.target_policy_noise, self.target_noise_clip = target_policy_noise, target_noise_clip
+        self.q_normalized_alpha, self.bc_all_rows = q_normalized_alpha, bc_all_rows
+        self.prioritized = prioritized
+        self.per_alpha, self.per_beta0, self.per_eps = per_alpha, per_beta0, per_eps
+        self.per_expert_bonus = per_expert_bonus
+        self.random_warmup = random_warmup
+        self.pretrained_updates = 0  # pre-training updates done (a resumed run does not redo them)
+        self._init_memories()
+        self._demonstrations = demonstrations
+        if _init_setup_model:
+            self._setup_model()
+
+    # -- setup ------------------------------------------------------------------------------------
+    def _setup_model(self) -> None:
+        if not 0.0 <= self.expert_fraction <= 1.0:
+            raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        super()._setup_model()
+        self.actor = self.policy.actor
+        self.actor_target = self.policy.actor_target
+        self.critic = self.policy.critic
+        self.critic_target = self.policy.critic_target
+        # Separate learning rates (the paper's 1e-3 and 1e-4): TD3Policy builds both with one.
+        # The fused Adam is one kernel per step instead of a Python loop over the tensors (3x here).
+        self.actor.optimizer = th.optim.Adam(self.actor.parameters(), lr=self.actor_lr, fused=True)
+        self.critic.optimizer = th.optim.Adam(self.critic.parameters(), lr=self.critic_lr, fused=True)
+        self._online = list(self.actor.parameters()) + list(self.critic.parameters())
+        self._targets = list(self.actor_target.parameters()) + list(self.critic_target.parameters())
+        self._critic_params = list(self.critic.parameters())
+        self._actor_weights, self._critic_weights = weight_matrices(self.actor), weight_matrices(self.critic)
+        if self.action_noise_sigma > 0:
+            n = int(np.prod(self.action_space.shape))
+            self.action_noise = NormalActionNoise(np.zeros(n), self.action_noise_sigma * np.ones(n))
+        self._add_initial_demonstrations()
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "actor",
+            "critic",
+            "actor_target",
+            "critic_target",
+            "_online",
+            "_targets",
+            "_critic_params",
+            "_actor_weights",
+            "_critic_weights",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "actor.optimizer", "critic.optimizer"], []
+
+    # -- the loss ---------------------------------------------------------------------------------
+    def losses(self, batch: Batch, update_actor: bool = True, bc_only: bool = False) -> dict[str, th.Tensor]:
+        """Every term of the combined loss on ``batch``, weighted sums as ``actor`` and ``critic``.
+
+        ``bc_only`` keeps only λ_BC·L_BC (and the actor's L2): the pre-training of the BC baselines.
+        """
+        obs, act = batch.observations, batch.actions
+        out: dict[str, th.Tensor] = {}
+        zero = obs.new_zeros(())
+        if bc_only:
+            out["q"] = out["l2_critic"] = zero
+            critic_loss = zero
+        else:
+            with th.no_grad():
+                next_act = self.actor_target(batch.next_observations)
+                if self.target_policy_noise > 0:
+                    noise = th.randn_like(next_act) * self.target_policy_noise
+                    next_act = (
+                        next_act + noise.clamp(-self.target_noise_clip, self.target_noise_clip)
+                    ).clamp(-1, 1)
+                next_qs = self.critic_target(batch.next_observations, next_act)
+                next_q = (
+                    next_qs[0]
+                    if len(next_qs) == 1
+                    else th.min(th.cat(next_qs, dim=1), dim=1, keepdim=True)[0]
+                )
+                target = batch.rewards + (1.0 - batch.terminated) * self.gamma * next_q
+            qs = self.critic(obs, act)
+            tds = [q - target for q in qs]
+            if batch.weights is None:
+                out["q"] = sum((td * td).mean() for td in tds)  # type: ignore[assignment]
+            else:
+                out["q"] = sum((batch.weights * td * td).mean() for td in tds)  # type: ignore[assignment]
+            out["td"] = tds[0].detach()
+            out["l2_critic"] = l2_of(self._critic_weights)
+            critic_loss = self.lambda_q * out["q"] + self.lambda_l2 * out["l2_critic"]
+        actor_loss = zero
+        if update_actor:
+            pi = self.actor(obs)
+            rows = slice(None) if self.bc_all_rows else slice(0, batch.n_expert)
+            out["bc"] = ((pi[rows] - act[rows]) ** 2).mean() if (self.bc_all_rows or batch.n_expert) else zero
+            out["l2_actor"] = l2_of(self._actor_weights)
+            actor_loss = self.lambda_bc * out["bc"] + self.lambda_l2 * out["l2_actor"]
+            if not bc_only:
+                # The actor term must not move the critic: its parameters stop recording here.
+                q_pi = frozen_forward(self.critic.q1_forward, self._critic_params, obs, pi)
+                out["a"] = -q_pi.mean()
+                if self.q_normalized_alpha is not None:
+                    out["a"] = out["a"] * (
+                        self.q_normalized_alpha / q_pi.abs().mean().detach().clamp_min(1e-6)
+                    )
+                actor_loss = actor_loss + self.lambda_a * out["a"]
+            else:
+                out["a"] = zero
+        out["actor"], out["critic"] = actor_loss, critic_loss
+        return out
+
+    def _update(self, batch: Batch, update_actor: bool, bc_only: bool = False) -> dict[str, th.Tensor]:
+        terms = self.losses(batch, update_actor, bc_only)
+        self.actor.optimizer.zero_grad(set_to_none=True)
+        self.critic.optimizer.zero_grad(set_to_none=True)
+        (terms["actor"] + terms["critic"]).backward()
+        if not bc_only:
+            self.critic.optimizer.step()
+        if update_actor:
+            self.actor.optimizer.step()
+            if not bc_only:
+                with th.no_grad():
+                    th._foreach_lerp_(self._targets, self._online, self.tau)
+        return terms
+
+    def _next_batch(self, batch_size: int, expert_only: bool) -> Batch:
+        t = self.table
+        if self.prioritized and not expert_only:
+            progress = 1.0 - self._current_progress_remaining
+            beta = self.per_beta0 + (1.0 - self.per_beta0) * progress
+            idx, w = t.sample_prioritized(self._rng, batch_size, beta)
+            return t.batch(idx, w)
+        if expert_only:
+            return self.mixed_batch(batch_size, 0)
+        return self.mixed_batch(*t.split(round(self.expert_fraction * batch_size), batch_size))
+
+    def _record(self, sums: th.Tensor, n: int, prefix: str) -> None:
+        values = (sums / max(n, 1)).tolist()
+        for name, v in zip(
+            ("actor_loss", "critic_loss", "bc_loss", "q_loss", "actor_q_loss"), values, strict=True
+        ):
+            self.logger.record(f"{prefix}/{name}", v)
+
+    def _accumulate(self, sums: th.Tensor, terms: dict[str, th.Tensor]) -> None:
+        keys = ("actor", "critic", "bc", "q", "a")
+        sums += th.stack([terms[k].detach() if k in terms else sums.new_zeros(()) for k in keys])
+
+    def train(self, gradient_steps: int, batch_size: int = 512) -> None:
+        """``gradient_steps`` online updates on mixed batches."""
+        self.policy.set_training_mode(True)
+        sums = th.zeros(5)
+        for _ in range(gradient_steps):
+            self._n_updates += 1
+            batch = self._next_batch(batch_size, expert_only=False)
+            terms = self._update(batch, update_actor=self._n_updates % self.policy_delay == 0)
+            if self.prioritized:
+                self._update_priorities(batch, terms["td"])
+            self._accumulate(sums, terms)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self._record(sums, gradient_steps, "train")
+
+    def _update_priorities(self, batch: Batch, td: th.Tensor) -> None:
+        assert batch.indices is not None
+        pr = np.abs(td.numpy().ravel()) + self.per_eps
+        pr[: batch.n_expert] += self.per_expert_bonus
+        self.table.update_priorities(batch.indices, pr**self.per_alpha)
+
+    def pretrain(self, steps: int | None = None, on_update=None, log_every: int = 1000) -> int:
+        """Pre-train on the expert memory alone; returns the updates done (resumes a partial one).
+
+        Every ``log_every`` updates the mean losses go to the logger (TensorBoard's x-axis counts
+        pre-training updates for the ``pretrain/`` tags).
+        """
+        total = self.pretrain_steps if steps is None else steps
+        if self.table.n_expert == 0:
+            if total:
+                raise ValueError("pre-training needs demonstrations in the expert memory")
+            return 0
+        if getattr(self, "_logger", None) is None:
+            from stable_baselines3.common.logger import configure
+
+            self.set_logger(configure(None, [""]))
+        self.policy.set_training_mode(True)
+        bc_only = self.pretrain_loss == "bc"
+        sums, n, logged, t0 = th.zeros(5), 0, 0, time.perf_counter()
+        while self.pretrained_updates < total:
+            batch = self._next_batch(self.batch_size, expert_only=True)
+            terms = self._update(batch, update_actor=True, bc_only=bc_only)
+            self._accumulate(sums, terms)
+            self.pretrained_updates += 1
+            n += 1
+            if on_update is not None:
+                on_update(self.pretrained_updates, total)
+            if self.pretrained_updates % log_every == 0 or self.pretrained_updates == total:
+                self._record(sums, n - logged, "pretrain")
+                self.logger.record("pretrain/seconds", time.perf_counter() - t0)
+                self.logger.dump(step=self.pretrained_updates)
+                sums.zero_()
+                logged = n
+        if n and bc_only:
+            # Only the actor learned: its targets start from it, not from the random initial actor.
+            self.actor_target.load_state_dict(self.actor.state_dict())
+        return n
+
+    def learn(
+        self: SelfCoL,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str = "CoL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfCoL:
+        """Pre-train (unless done), then interact for ``total_timesteps`` steps with online updates."""
+        return super().learn(
+            total_timesteps, callback, log_interval, tb_log_name, reset_num_timesteps, progress_bar
+        )
+
+    def _before_rollouts(self) -> None:
+        # Pre-training happens here, once the logger exists and before the callbacks' training start
+        # (an evaluation callback then scores the pre-trained policy at step 0).
+        if self.pretrained_updates < self.pretrain_steps and self.table.n_expert:
+            self.pretrain()

@@ -1,0 +1,225 @@
+"""The methods ``opfor col train --method NAME`` runs: Cycle-of-Learning, its ablations and its baselines.
+
+Each is an algorithm class and the settings that make it that method; anything else is the
+class's default (the paper's, for :class:`~opfor.col.algorithm.CoL`). A user's ``--set NAME=VALUE``
+overrides come last. ``docs/col.md`` says where every setting comes from.
+"""
+
+from __future__ import annotations
+
+import inspect
+import re
+from dataclasses import dataclass, field
+from typing import Any
+
+from opfor.errors import OpforError, did_you_mean
+
+
+@dataclass(frozen=True)
+class Method:
+    """A named method: which algorithm class, with which settings, and whether it needs demonstrations."""
+
+    name: str
+    algorithm: str  # "col", "rlpd" or "dapg"
+    settings: dict[str, Any] = field(default_factory=dict)
+    uses_demos: bool = True
+    doc: str = ""
+
+
+# TD3+BC's own hyperparameters (Fujimoto & Gu 2021, Table 2 / its released code).
+_TD3_BC = {
+    "n_critics": 2,
+    "policy_delay": 2,
+    "target_policy_noise": 0.2,
+    "target_noise_clip": 0.5,
+    "q_normalized_alpha": 2.5,
+    "bc_all_rows": True,
+    "actor_lr": 3e-4,
+    "critic_lr": 3e-4,
+    "tau": 0.005,
+    "batch_size": 256,
+    "train_freq": 1,
+    "gradient_steps": 1,
+    "action_noise_sigma": 0.1,
+    "lambda_l2": 0.0,
+    "net_arch": [256, 256],
+    "activation": "relu",
+}
+
+# Where opfor's Cycle-of-Learning departs from the paper's values, and why (docs/col.md has the
+# measurements). ``--paper`` (``paper=True``) runs the paper's values instead.
+DEVIATIONS: dict[str, Any] = {
+    # The paper's unscaled -Q(s, pi(s)) outweighs the BC loss here: after 4000 pre-training updates
+    # the actor had left the demonstrations (BC loss 0.55, return -342; BC alone: 0.15, +198).
+    # TD3+BC's scaling by alpha / mean|Q| keeps the two terms comparable (return +199 at 4500).
+    "q_normalized_alpha": 2.5,
+    # Compute (2 cores shared by a team): half the paper's 512 rows per update and pre-training
+    # updates, and 2x64 instead of 3x128 hidden units (about 7x fewer FLOPs per update).
+    "batch_size": 256,
+    "pretrain_steps": 10_000,
+    "net_arch": [64, 64],
+}
+
+METHODS: dict[str, Method] = {
+    m.name: m
+    for m in (
+        Method("col", "col", doc="Cycle-of-Learning: pre-training, then the combined loss on 25/75 batches"),
+        Method(
+            "bc",
+            "col",
+            {"pretrain_loss": "bc", "gradient_steps": 0},
+            doc="behavior cloning: the pre-training's BC loss alone, no reinforcement learning",
+        ),
+        Method(
+            "ddpg",
+            "col",
+            {"pretrain_steps": 0, "lambda_bc": 0.0, "expert_fraction": 0.0},
+            uses_demos=False,
+            doc="DDPG with the same networks and settings, no demonstrations",
+        ),
+        Method(
+            "bc+ddpg",
+            "col",
+            {"pretrain_loss": "bc", "lambda_bc": 0.0, "expert_fraction": 0.0},
+            doc="pre-train the actor by cloning, then plain DDPG",
+        ),
+        Method("col-pt", "col", {"pretrain_steps": 0}, doc="CoL without pre-training"),
+        Method("col-bc", "col", {"lambda_bc": 0.0}, doc="CoL without the BC loss"),
+        Method(
+            "col+per",
+            "col",
+            {"prioritized": True},
+            doc="CoL with prioritised replay over both memories instead of the fixed ratio",
+        ),
+        Method(
+            "td3+bc",
+            "col",
+            _TD3_BC,
+            doc="TD3+BC (Fujimoto & Gu 2021, alpha 2.5): offline on the demonstrations, then online",
+        ),
+        Method(
+            "dapg",
+            "dapg",
+            doc="DAPG (Rajeswaran et al. 2018): BC pre-training, then natural policy gradient with "
+            "the demonstration-augmented gradient weighted lambda0*lambda1^k",
+        ),
+        Method(
+            "rlpd",
+            "rlpd",
+            doc="RLPD (Ball et al. 2023): SAC, 50/50 batches, LayerNorm critics, an ensemble of 10 "
+            "with the target the min over 2 drawn, several updates per step, no pre-training",
+        ),
+    )
+}
+
+
+def resolve_method(name: str) -> Method:
+    """The method called ``name``, or a one-line error listing them."""
+    if name not in METHODS:
+        raise OpforError(
+            f"unknown method '{name}'{did_you_mean(name, METHODS)}; use one of {', '.join(METHODS)}"
+        )
+    return METHODS[name]
+
+
+def algorithm_class(name: str) -> type:
+    """The SB3 algorithm class of an algorithm name."""
+    if name == "col":
+        from opfor.col.algorithm import CoL
+
+        return CoL
+    if name == "rlpd":
+        from opfor.col.rlpd import RLPD
+
+        return RLPD
+    if name == "dapg":
+        from opfor.col.dapg import DAPG
+
+        return DAPG
+    raise ValueError(name)
+
+
+# Settings that are not constructor arguments of the algorithm class: they build its policy_kwargs.
+POLICY_SETTINGS = {
+    "net_arch": (list, "hidden layer sizes of actor and critic"),
+    "activation": (str, "hidden activation: elu, relu or tanh"),
+}
+ACTIVATIONS = ("elu", "relu", "tanh")
+_SIMPLE = (int, float, bool, str)
+_NOT_SETTINGS = ("verbose", "device", "seed", "tensorboard_log", "policy_kwargs", "stats_window_size")
+
+
+def hyperparameters(cls: type) -> dict[str, tuple[type, Any]]:
+    """The algorithm's settable hyperparameters: name -> (type, default), from its constructor."""
+    out: dict[str, tuple[type, Any]] = {}
+    for p in inspect.signature(cls.__init__).parameters.values():
+        if p.kind is not p.KEYWORD_ONLY or p.name.startswith("_") or p.name in _NOT_SETTINGS:
+            continue
+        # Annotations are strings here (postponed evaluation): the first simple type named wins.
+        found = [(m.start(), t) for t in _SIMPLE if (m := re.search(rf"\b{t.__name__}\b", str(p.annotation)))]
+        if found:
+            out[p.name] = (min(found, key=lambda f: f[0])[1], p.default)
+        elif isinstance(p.default, str):
+            out[p.name] = (str, p.default)
+    return out
+
+
+def method_settings(
+    method: Method, overrides: dict[str, Any] | None = None, paper: bool = False
+) -> dict[str, Any]:
+    """The method's settings with the user's overrides on top, checked against its algorithm.
+
+    Cycle-of-Learning's family starts from :data:`DEVIATIONS` unless ``paper`` asks for the
+    paper's values everywhere.
+    """
+    params = hyperparameters(algorithm_class(method.algorithm))
+    base = DEVIATIONS if method.algorithm == "col" and method.name != "td3+bc" and not paper else {}
+    settings = {**base, **method.settings, **(overrides or {})}
+    for name in settings:
+        if name not in params and name not in POLICY_SETTINGS:
+            known = [*params, *POLICY_SETTINGS]
+            raise OpforError(
+                f"method '{method.name}' has no setting '{name}'{did_you_mean(name, known)}; "
+                f"its settings: {', '.join(sorted(known))}"
+            )
+    return settings
+
+
+def parse_setting(text: str) -> tuple[str, str]:
+    """``NAME=VALUE`` of ``--set``."""
+    name, eq, value = text.partition("=")
+    if not eq or not name:
+        raise OpforError(f"--set {text}: expected NAME=VALUE, e.g. --set lambda_bc=0.5")
+    return name.strip().replace("-", "_"), value.strip()
+
+
+def convert_setting(method: Method, name: str, value: str) -> Any:
+    """A ``--set`` value as the type of the method's setting ``name``."""
+    params = hyperparameters(algorithm_class(method.algorithm))
+    if name == "net_arch":
+        try:
+            sizes = [int(v) for v in value.replace(",", " ").split()]
+        except ValueError:
+            sizes = []
+        if not sizes or min(sizes) < 1:
+            raise OpforError(f"--set net_arch={value}: expected layer sizes, e.g. net_arch=128,128,128")
+        return sizes
+    if name == "activation":
+        if value not in ACTIVATIONS:
+            raise OpforError(f"--set activation={value}: use one of {', '.join(ACTIVATIONS)}")
+        return value
+    if name not in params:
+        method_settings(method, {name: None})  # raises the located error
+    tp, default = params[name]
+    if value.lower() == "none" and default is None:
+        return None
+    try:
+        if tp is bool:
+            if value.lower() not in ("true", "false", "1", "0"):
+                raise ValueError(value)
+            return value.lower() in ("true", "1")
+        if tp is int:
+            return int(float(value)) if float(value).is_integer() else int(value)
+        return tp(value)
+    except ValueError:
+        raise OpforError(f"--set {name}={value}: expected {tp.__name__}") from None

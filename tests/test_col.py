@@ -1,0 +1,205 @@
+"""Cycle-of-Learning: the combined loss by hand, the memories and their batches, interventions, save/load."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from col_helpers import pendulum_demos
+from stable_baselines3 import TD3
+
+from opfor.col.algorithm import CoL
+from opfor.col.buffers import SumTree, TransitionTable
+from opfor.col.dapg import DAPG
+from opfor.col.rlpd import EnsembleCritic
+
+TINY = {"policy_kwargs": {"net_arch": [8, 8]}, "batch_size": 8, "pretrain_steps": 0, "device": "cpu"}
+
+
+def _mlp(
+    x: th.Tensor, layers: list[th.nn.Linear], act=th.nn.functional.elu, squash: bool = False
+) -> th.Tensor:
+    """A forward pass written out from the layers' weights."""
+    for i, layer in enumerate(layers):
+        x = x @ layer.weight.T + layer.bias
+        if i < len(layers) - 1:
+            x = act(x)
+    return th.tanh(x) if squash else x
+
+
+def _linears(module: th.nn.Module) -> list[th.nn.Linear]:
+    return [m for m in module.modules() if isinstance(m, th.nn.Linear)]
+
+
+def test_combined_loss_matches_a_hand_computation():
+    demos = pendulum_demos(1)
+    model = CoL(
+        "MlpPolicy", gym.make("Pendulum-v1"), demos, seed=3, lambda_bc=0.7, lambda_a=1.3, lambda_q=0.9, **TINY
+    )
+    model.lambda_l2 = 0.01
+    t = model.table
+    t.add_agent(*(np.ones((1, 3)), np.zeros((1, 1)), [2.0], np.zeros((1, 3)), [1.0]))
+    batch = t.batch(np.array([0, 1, 2, t.expert_capacity, t.expert_capacity]))
+    got = model.losses(batch)
+
+    obs, act, rew, nxt, term = batch[:5]
+    actor, actor_t = _linears(model.actor), _linears(model.actor_target)
+    q_net, q_net_t = _linears(model.critic), _linears(model.critic_target)
+    q = _mlp(th.cat([obs, act], 1), q_net)
+    y = rew + 0.99 * (1 - term) * _mlp(th.cat([nxt, _mlp(nxt, actor_t, squash=True)], 1), q_net_t)
+    pi = _mlp(obs, actor, squash=True)
+    hand = {
+        "q": ((q - y.detach()) ** 2).mean(),
+        "bc": ((pi[:3] - act[:3]) ** 2).mean(),  # the three expert rows only
+        "a": -_mlp(th.cat([obs, pi], 1), q_net).mean(),
+        "l2_actor": 0.5 * sum((m.weight**2).sum() for m in actor),
+        "l2_critic": 0.5 * sum((m.weight**2).sum() for m in q_net),
+    }
+    for name, value in hand.items():
+        assert float(got[name].detach()) == pytest.approx(float(value.detach()), rel=1e-5), name
+    total = (
+        0.7 * hand["bc"] + 1.3 * hand["a"] + 0.9 * hand["q"] + 0.01 * (hand["l2_actor"] + hand["l2_critic"])
+    )
+    assert float((got["actor"] + got["critic"]).detach()) == pytest.approx(float(total.detach()), rel=1e-5)
+
+    # L_A moves the actor only: the critic's gradient is that of λ_Q·L_Q1 + λ_L2·L2(critic) alone.
+    (got["actor"] + got["critic"]).backward()
+    expected = th.autograd.grad(0.9 * hand["q"] + 0.01 * hand["l2_critic"], list(model.critic.parameters()))
+    for p, g in zip(model.critic.parameters(), expected, strict=True):
+        assert th.allclose(p.grad, g, atol=1e-6)
+
+
+def _marked_table(n_expert: int = 10, n_agent: int = 50) -> TransitionTable:
+    """Expert rows have reward 1, agent rows reward 0, and actions that tell them apart."""
+    t = TransitionTable(obs_dim=2, act_dim=1, buffer_size=40, expert_capacity=n_expert + 5)
+    t.add_demonstrations(
+        np.zeros((n_expert, 2)),
+        np.full((n_expert, 1), 0.5),
+        np.ones(n_expert),
+        np.zeros((n_expert, 2)),
+        np.zeros(n_expert),
+    )
+    for _ in range(n_agent):  # more than the 40 rows: the oldest go
+        t.add_agent(np.zeros((1, 2)), np.full((1, 1), -0.5), [0.0], np.zeros((1, 2)), [0.0])
+    return t
+
+
+def test_every_batch_holds_exactly_the_ratio_expert_rows_first():
+    t = _marked_table()
+    assert (t.n_expert, t.n_agent) == (10, 40)
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        b = t.batch(t.sample_rows(rng, *t.split(128, 512)))
+        assert b.n_expert == 128 and len(b.rewards) == 512
+        assert b.rewards[:128].eq(1).all() and b.rewards[128:].eq(0).all()
+
+
+def test_the_bc_loss_reads_expert_rows_only():
+    model = CoL("MlpPolicy", gym.make("Pendulum-v1"), pendulum_demos(1), seed=0, **TINY)
+    t = model.table
+    for _ in range(20):
+        t.add_agent(np.zeros((1, 3)), np.ones((1, 1)), [0.0], np.zeros((1, 3)), [0.0])
+    idx = t.sample_rows(np.random.default_rng(1), 4, 12)
+    before = model.losses(t.batch(idx))["bc"]
+    t.rows[t.expert_capacity :, t.cols["act"]] = -1.0  # every agent action changes
+    assert float(model.losses(t.batch(idx))["bc"]) == pytest.approx(float(before))
+    t.rows[: t.n_expert, t.cols["act"]] += 0.5  # an expert action changes: the loss does
+    assert float(model.losses(t.batch(idx))["bc"]) != pytest.approx(float(before))
+
+
+def test_sum_tree_samples_in_proportion_to_priority():
+    tree = SumTree(5)
+    tree.set(np.array([0, 1, 2, 3, 4, 4]), np.array([1.0, 0.0, 3.0, 0.0, 9.0, 4.0]))  # row 4: last write
+    assert tree.total == pytest.approx(8.0)
+    rows = tree.find(np.random.default_rng(0).uniform(0, tree.total, 40_000))
+    counts = np.bincount(rows, minlength=5) / len(rows)
+    assert counts == pytest.approx([1 / 8, 0, 3 / 8, 0, 4 / 8], abs=0.01)
+
+
+class EveryOtherStep:
+    """Takes over every other step with full positive torque."""
+
+    def __init__(self):
+        self.resets, self.steps, self.taken = 0, 0, 0
+
+    def reset(self, obs):
+        self.resets += 1
+
+    def act(self, obs, agent_action):
+        self.steps += 1
+        if self.steps % 2:
+            return None
+        self.taken += 1
+        return np.array([2.0], np.float32)
+
+
+def test_interventions_land_in_the_expert_memory():
+    demos = pendulum_demos(1)
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        demos,
+        seed=0,
+        learning_starts=50,
+        train_freq=50,
+        gradient_steps=2,
+        **TINY,
+    )
+    model.intervener = EveryOtherStep()
+    model.learn(400)
+    t = model.table
+    assert model.intervener.taken == model.intervened_steps == 200
+    assert t.n_expert == len(demos) + 200 and t.n_agent == 200
+    assert model.intervener.resets == 3  # the first episode and the two that followed it
+    taken = t.rows[len(demos) : t.n_expert, t.cols["act"]]
+    assert np.all(taken == 1.0)  # the intervener's torque 2.0, stored scaled to [-1, 1]
+    assert np.all(t.rows[t.expert_capacity : t.expert_capacity + 200, t.cols["act"]] != 1.0)
+
+
+def test_save_load_round_trip_and_sb3_td3_reads_the_policy(tmp_path):
+    env = gym.make("Pendulum-v1")
+    model = CoL("MlpPolicy", env, pendulum_demos(1), seed=0, **{**TINY, "pretrain_steps": 5})
+    model.learn(100)
+    model.save(tmp_path / "policy.zip")
+    obs = np.random.default_rng(0).normal(size=(5, 3)).astype(np.float32)
+    want = model.predict(obs, deterministic=True)[0]
+    for loader in (CoL, TD3):
+        loaded = loader.load(tmp_path / "policy.zip", device="cpu")
+        assert np.allclose(loaded.predict(obs, deterministic=True)[0], want)
+    loaded = CoL.load(tmp_path / "policy.zip", env=env)
+    assert (loaded.pretrained_updates, loaded.lambda_l2, loaded.critic_lr) == (5, 1e-5, 1e-4)
+
+
+def test_dapg_and_rlpd_save_and_load(tmp_path):
+    from opfor.col.rlpd import RLPD
+
+    env = gym.make("Pendulum-v1")
+    obs = np.zeros((2, 3), np.float32)
+    for cls, kw in (
+        (RLPD, {"learning_starts": 20, "utd_ratio": 2, "batch_size": 8}),
+        (DAPG, {"n_steps": 64, "batch_size": 64}),
+    ):
+        model = cls("MlpPolicy", env, pendulum_demos(1), seed=0, policy_kwargs={"net_arch": [8]}, **kw)
+        model.learn(64)
+        model.save(tmp_path / "m.zip")
+        loaded = cls.load(tmp_path / "m.zip", device="cpu")
+        assert np.allclose(
+            loaded.predict(obs, deterministic=True)[0], model.predict(obs, deterministic=True)[0]
+        )
+
+
+def test_the_ensemble_is_one_stacked_network_equal_to_its_members():
+    critic = EnsembleCritic(3, 1, [16, 16], members=5, layer_norm=True)
+    assert len(list(critic.parameters())) == 3 + 3 + 2 + 2  # stacked tensors, not 5 modules
+    obs, act = th.randn(7, 3), th.randn(7, 1)
+    q = critic(obs, act)
+    assert q.shape == (5, 7, 1)
+    for m in (0, 3):
+        x = th.cat([obs, act], 1)
+        for i in range(3):
+            x = x @ critic.weights[i][m] + critic.biases[i][m]
+            if i < 2:
+                x = th.relu(th.nn.functional.layer_norm(x, (16,)) * critic.gains[i][m] + critic.shifts[i][m])
+        assert th.allclose(q[m], x, atol=1e-5)
+    assert th.allclose(critic(obs, act, th.tensor([3, 0])), q[[3, 0]], atol=1e-6)

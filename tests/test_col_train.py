@@ -1,0 +1,174 @@
+"""``opfor col train``, ``compare``, ``methods``: every method runs, runs resume, bad input gets one line."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from col_helpers import lander_demos, pendulum_demos
+
+from opfor.cli import main
+from opfor.col.compare import compare_runs
+from opfor.col.methods import METHODS
+from opfor.col.train import read_rows, train_run
+from opfor.errors import OpforError
+
+# Tiny networks and batches, so that a few hundred steps of every method take seconds.
+SMALL = {"net_arch": [16, 16], "batch_size": 32}
+PER_METHOD = {
+    "dapg": {"n_steps": 128, "batch_size": 64, "pretrain_epochs": 1},
+    "rlpd": {"utd_ratio": 2, "learning_starts": 100},
+}
+
+
+def _settings(method: str) -> dict:
+    if method == "dapg":
+        return {"net_arch": [16, 16], **PER_METHOD["dapg"]}
+    if method == "rlpd":
+        return {**SMALL, **PER_METHOD["rlpd"]}
+    extra = (
+        {"pretrain_steps": 20, "train_freq": 50, "gradient_steps": 5}
+        if METHODS[method].algorithm == "col"
+        else {}
+    )
+    return {**SMALL, **extra, **PER_METHOD.get(method, {})}
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_every_method_runs_a_few_hundred_steps(tmp_path, method):
+    demos = pendulum_demos(1)
+    run = train_run(
+        "Pendulum-v1",
+        method,
+        tmp_path / method,
+        demos=demos,
+        steps=200,
+        eval_every=100,
+        eval_episodes=1,
+        overrides=_settings(method),
+        progress=False,
+        print_lines=False,
+    )
+    rows = read_rows(run / "evaluations.csv")
+    assert [r["steps"] for r in rows][-1] >= 200 and rows[0]["steps"] == 0
+    assert all(np.isfinite(r["mean_return"]) for r in rows)
+    meta = json.loads((run / "run.json").read_text())
+    assert meta["final"]["steps"] == rows[-1]["steps"] and (run / "policy.zip").is_file()
+    assert (run / "pretrained.zip").is_file() == (meta["pretrained_updates"] > 0)
+
+
+def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path):
+    demos = pendulum_demos(1)
+    kw = {
+        "demos": demos,
+        "eval_every": 200,
+        "eval_episodes": 1,
+        "overrides": _settings("col"),
+        "progress": False,
+    }
+    run = train_run("Pendulum-v1", "col", tmp_path / "r", steps=400, **kw)
+    first = json.loads((run / "checkpoint" / "state.json").read_text())
+    assert first["steps"] == 400 and first["pretrained_updates"] == 20
+    train_run("Pendulum-v1", "col", run, steps=800, resume=True, **kw)
+    rows = read_rows(run / "evaluations.csv")
+    assert [r["steps"] for r in rows] == [0, 200, 400, 600, 800]
+    state = json.loads((run / "checkpoint" / "state.json").read_text())
+    assert state["pretrained_updates"] == 20  # pre-training is not redone
+    assert state["updates"] == first["updates"] + 8 * 5  # the resumed part trained, a burst per 50 steps
+    with pytest.raises(OpforError, match="exists and is not empty"):
+        train_run("Pendulum-v1", "col", run, steps=800, **kw)
+    with pytest.raises(OpforError, match="resume it with those"):
+        train_run("Pendulum-v1", "col", run, steps=900, seed=5, resume=True, **kw)
+    with pytest.raises(OpforError, match="nothing to resume"):
+        train_run("Pendulum-v1", "col", tmp_path / "new", steps=900, resume=True, **kw)
+
+
+def test_compare_draws_curves_and_tables_seeds(tmp_path):
+    demos = pendulum_demos(1)
+    runs = [
+        train_run(
+            "Pendulum-v1",
+            "col",
+            tmp_path / f"col-{seed}",
+            demos=demos,
+            steps=100,
+            seed=seed,
+            eval_every=50,
+            eval_episodes=1,
+            overrides=_settings("col"),
+            progress=False,
+        )
+        for seed in (0, 1)
+    ]
+    summary = compare_runs(runs, tmp_path / "cmp")
+    (group,) = summary["groups"]
+    assert group["method"] == "col" and group["seeds"] == [0, 1] and group["final_ci95"] is not None
+    assert len(group["handover"]) == 2
+    assert (tmp_path / "cmp" / "curves.png").stat().st_size > 1000
+    assert "| Pendulum-v1 | col | 2 |" in (tmp_path / "cmp" / "results.md").read_text()
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--env", "lunar-dense", "--method", "colbc"], "unknown method 'colbc' (did you mean 'col-bc'"),
+        (["--env", "CartPole-v1", "--method", "ddpg"], "has a Discrete action space"),
+        (["--env", "lunar-moon", "--method", "col"], "unknown task 'lunar-moon'"),
+        (["--env", "lunar-dense", "--method", "col"], "learns from demonstrations: give --demos"),
+        (["--env", "lunar-dense", "--set", "lambda_bc"], "expected NAME=VALUE"),
+        (["--env", "lunar-dense", "--set", "lamda_bc=2"], "no setting 'lamda_bc' (did you mean 'lambda_bc'"),
+        (["--env", "lunar-dense", "--set", "tau=fast"], "--set tau=fast: expected float"),
+        (["--env", "lunar-dense", "--steps", "0"], "--steps must be at least 1"),
+    ],
+)
+def test_bad_input_gets_one_line_and_exit_1(tmp_path, capsys, argv, message):
+    code = main(["col", "train", *argv, "--out", str(tmp_path / "run"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 1 and message in err and "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1
+
+
+def test_compare_refuses_what_is_not_a_run(tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    assert main(["col", "compare", str(tmp_path / "empty"), "--out", str(tmp_path / "c")]) == 1
+    assert "not a CoL run" in capsys.readouterr().err
+
+
+def test_methods_lists_every_method_and_its_settings(capsys):
+    assert main(["col", "methods"]) == 0
+    out = capsys.readouterr().out
+    assert all(name in out for name in METHODS)
+    assert main(["col", "methods", "col"]) == 0
+    out = capsys.readouterr().out
+    for line in ("lambda_bc = 1.0", "lambda_l2 = 1e-05", "expert_fraction = 0.25", "tau = 0.001"):
+        assert line in out
+    assert "batch_size = 256  [int]   (--paper: 512)" in out
+
+
+def test_eval_and_inspect_accept_a_col_run(tmp_path, capsys):
+    demos = lander_demos(1, seed=3)
+    run = train_run(
+        "lunar-dense",
+        "bc",
+        tmp_path / "lander",
+        demos=demos,
+        steps=50,
+        eval_every=50,
+        eval_episodes=1,
+        overrides={"net_arch": [16], "batch_size": 16, "pretrain_steps": 30},
+        progress=False,
+    )
+    assert main(["eval", str(run), "--episodes", "2", "--json"]) == 0
+    summary = json.loads(capsys.readouterr().out)["summary"]
+    assert summary["episodes"] == 2 and np.isfinite(summary["mean"])
+    out = tmp_path / "lander.rrd"
+    assert main(["inspect", str(run), "--out", str(out)]) == 0
+    assert f"wrote {out}" in capsys.readouterr().out
+    import rerun as rr
+
+    reader = rr.chunk.RrdReader(out)
+    assert reader.blueprints()
+    paths = {chunk.entity_path for chunk in reader.stream()}
+    for entity in ("lander/trajectory", "lander/terrain", "actions/a0", "actions/a1", "q_pi", "reward"):
+        assert f"/episode_0/{entity}" in paths, entity
