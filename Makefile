@@ -52,7 +52,7 @@ format: $(STAMP)
 	$(BIN)/ruff check --fix .
 
 bench: $(STAMP)
-	for b in arena behaviors record clone refine retention inspection; do $(BIN)/python tools/bench/$$b.py || exit 1; done
+	for b in arena behaviors record clone refine retention inspection col; do $(BIN)/python tools/bench/$$b.py || exit 1; done
 
 clean:
 	rm -rf $(VENV) build *.egg-info

@@ -60,6 +60,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="set a setting of the method (repeatable; 'opfor col methods NAME' lists them), e.g. tau=0.005",
     )
     p.add_argument(
+        "--intervene",
+        metavar="WHO",
+        help="someone watching may take over, their steps going to the expert memory: keyboard "
+        "(hold Shift in a pygame window) or lander-tilt[:RADIANS] (the heuristic, when the lander tilts)",
+    )
+    p.add_argument(
         "--paper",
         action="store_true",
         help="the paper's values where opfor's defaults depart ('opfor col methods col' shows both)",
@@ -113,11 +119,13 @@ def cmd_train(args: argparse.Namespace) -> int:
         eval_every=args.eval_every,
         eval_episodes=args.eval_episodes,
         overrides=overrides,
+        intervene=args.intervene,
         paper=args.paper,
         resume=args.resume,
         progress=not args.no_progress and sys.stderr.isatty(),
     )
-    final = json.loads((run / "run.json").read_text())["final"]
+    meta = json.loads((run / "run.json").read_text())
+    final = meta["final"]
     if args.json:
         print(json.dumps(final, indent=2))
     else:
@@ -127,6 +135,8 @@ def cmd_train(args: argparse.Namespace) -> int:
             f"over {final['episodes']} episodes after {final['steps']:,} steps ({final['seconds']:.0f} s); "
             f"policy in {run / 'policy.zip'}"
         )
+        if meta["intervened_steps"]:
+            print(f"{meta['intervened_steps']:,} steps taken over (--intervene) went to the expert memory")
     return 0
 
 

@@ -19,7 +19,7 @@ def test_pretraining_alone_lifts_lunar_lander_far_above_random():
     demos = lander_demos(episodes=5, seed=50)
     # opfor's defaults for col (DEVIATIONS), with a smaller batch and fewer updates for CI.
     model = make_model(
-        METHODS["col"], env, demos, seed=0, overrides={"batch_size": 64, "pretrain_steps": 4000}
+        METHODS["col"], env, demos, seed=0, overrides={"batch_size": 64, "pretrain_steps": 1500}
     )
     seeds = [eval_seed(0, k) for k in range(6)]
     before = evaluate(model, env, seeds)

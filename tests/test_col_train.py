@@ -125,7 +125,7 @@ def test_compare_draws_curves_and_tables_seeds(tmp_path):
 def test_bad_input_gets_one_line_and_exit_1(tmp_path, capsys, argv, message):
     code = main(["col", "train", *argv, "--out", str(tmp_path / "run"), "--no-progress"])
     err = capsys.readouterr().err
-    assert code == 1 and message in err and "Traceback" not in err
+    assert code == 1 and message in err and "Traceback" not in err, err
     assert len(err.strip().splitlines()) == 1
 
 
@@ -141,9 +141,11 @@ def test_methods_lists_every_method_and_its_settings(capsys):
     assert all(name in out for name in METHODS)
     assert main(["col", "methods", "col"]) == 0
     out = capsys.readouterr().out
-    for line in ("lambda_bc = 1.0", "lambda_l2 = 1e-05", "expert_fraction = 0.25", "tau = 0.001"):
+    for line in ("lambda_bc = 1.0", "lambda_l2 = 1e-05", "expert_fraction = 0.25", "gamma = 0.99"):
         assert line in out
-    assert "batch_size = 256  [int]   (--paper: 512)" in out
+    assert (
+        "batch_size = 256  [int]   (--paper: 512)" in out and "tau = 0.005  [float]   (--paper: 0.001)" in out
+    )
 
 
 def test_eval_and_inspect_accept_a_col_run(tmp_path, capsys):

@@ -51,13 +51,20 @@ _TD3_BC = {
 DEVIATIONS: dict[str, Any] = {
     # The paper's unscaled -Q(s, pi(s)) outweighs the BC loss here: after 4000 pre-training updates
     # the actor had left the demonstrations (BC loss 0.55, return -342; BC alone: 0.15, +198).
-    # TD3+BC's scaling by alpha / mean|Q| keeps the two terms comparable (return +199 at 4500).
-    "q_normalized_alpha": 2.5,
+    # Scaling it by alpha / mean|Q| (TD3+BC's normalisation) keeps the terms comparable. TD3+BC's
+    # alpha 2.5 let the policy drift after the hand-over (tuning seed 100: pre-trained 240, then
+    # 218, 271, 199 at 10k-30k steps; seed 1: 246, then 90-251); alpha 1: 275, then 265, 273.
+    "q_normalized_alpha": 1.0,
     # Compute (2 cores shared by a team): half the paper's 512 rows per update and pre-training
     # updates, and 2x64 instead of 3x128 hidden units (about 7x fewer FLOPs per update).
     "batch_size": 256,
     "pretrain_steps": 10_000,
     "net_arch": [64, 64],
+    # The paper's slow critic (lr 1e-4, tau 1e-3) could not follow the policy onto its own states
+    # after the hand-over: pre-trained 209, then -60 at 10k steps. A faster one (tuning seed 100):
+    # pre-trained 240, 218 at 10k, 271 at 20k.
+    "critic_lr": 5e-4,
+    "tau": 0.005,
 }
 
 METHODS: dict[str, Method] = {

@@ -287,6 +287,7 @@ def train_run(
     eval_episodes: int = 20,
     overrides: dict[str, Any] | None = None,
     intervener=None,
+    intervene: str | None = None,
     paper: bool = False,
     resume: bool = False,
     progress: bool = True,
@@ -295,7 +296,8 @@ def train_run(
     """Train ``method`` on ``task`` for ``steps`` environment steps into the run dir ``out``; returns it.
 
     ``demos`` is a demonstrations directory or Minari id, or already loaded
-    :class:`~opfor.col.demos.Demonstrations`; ``intervener`` may take over any step; ``paper`` runs
+    :class:`~opfor.col.demos.Demonstrations`; ``intervener`` (or the one named ``intervene``:
+    ``keyboard``, ``lander-tilt[:RADIANS]``) may take over any step; ``paper`` runs
     the paper's values where opfor's defaults depart from them (:data:`~opfor.col.methods.DEVIATIONS`).
     """
     _check_budget(steps, eval_every, eval_episodes)
@@ -325,7 +327,13 @@ def train_run(
         raise OpforError(
             f"method '{method}' learns from demonstrations: give --demos DIR (made by 'opfor col demos')"
         )
-    env = make_task_env(task)
+    if intervene is not None and intervener is not None:
+        raise ValueError("give an intervener or its name, not both")
+    env = make_task_env(task, **({"render_mode": "rgb_array"} if intervene == "keyboard" else {}))
+    if intervene is not None:
+        from opfor.col.intervention import make_intervener
+
+        intervener = make_intervener(intervene, env)
     demonstrations = None
     if resume and spec.algorithm != "dapg":
         pass  # the checkpoint's memory holds the demonstrations (and any interventions)
