@@ -1,5 +1,6 @@
-"""``opfor col``: Cycle-of-Learning from the command line (train, compare, methods).
+"""``opfor col``: Cycle-of-Learning from the command line (demos, train, compare, methods).
 
+``opfor col demos`` records demonstrations (its body is :func:`opfor.col.demos.demos_command`);
 ``opfor col train`` runs one method on one task into a run directory; ``opfor col compare``
 draws the learning curves of many runs and tables them; ``opfor col methods`` lists the methods
 and every setting ``--set`` accepts, with its default.
@@ -19,10 +20,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     col = sub.add_parser(
         "col",
-        help="Cycle-of-Learning: continuous control from demonstrations (train, compare, methods)",
+        help="Cycle-of-Learning: continuous control from demonstrations (demos, train, compare, methods)",
         description="Cycle-of-Learning (Goecks et al., AAMAS 2020) and its baselines on continuous control.",
     )
     colsub = col.add_subparsers(dest="col_command", metavar="SUBCOMMAND", required=True)
+
+    from opfor.col.demos import add_demos_arguments, demos_command
+
+    p = colsub.add_parser(
+        "demos",
+        help="record demonstrations: the scripted human-like pilot, you at the keyboard, or a behavior",
+        description="Play whole episodes of TASK by a demonstrator into a dataset directory "
+        "(docs/demonstrations.md), the expert memory of 'opfor col train --demos DIR'.",
+    )
+    add_demos_arguments(p)
+    p.set_defaults(func=demos_command)
 
     p = colsub.add_parser(
         "train",

@@ -6,7 +6,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from opfor.cli_authoring import add_arena_option, print_results
+from opfor.cli_authoring import add_arena_option, check_at_least, check_episodes, check_seed, print_results
 from opfor.errors import Diagnostic, OpforError
 
 
@@ -42,6 +42,11 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_inspect(args: argparse.Namespace) -> int:
     """Log the sources, print each one's episode table, and say where the recording went."""
+    check_seed(args.seed)
+    check_episodes(args.episodes)
+    check_at_least(args.episode, "--episode", 0)
+    if args.out is not None and Path(args.out).suffix != ".rrd":
+        raise OpforError(f"--out {args.out}: a rerun recording is written as an .rrd file")
     from opfor.col.run import inspect_command, is_col_run
 
     if is_col_run(args.source):  # a Cycle-of-Learning run: trajectory, actions and Q(s, pi(s))

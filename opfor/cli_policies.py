@@ -15,12 +15,17 @@ from pathlib import Path
 from opfor.cli_authoring import (
     add_arena_option,
     arena_from_args,
+    check_at_least,
     check_episodes,
+    check_out_dir,
+    check_seed,
     load_checked_behavior,
     print_results,
+    rollout_behavior,
 )
-from opfor.errors import OpforError
-from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, rollout
+from opfor.errors import Diagnostic, Location, OpforError
+from opfor.evaluate import Agent, EpisodeResult, rollout
+from opfor.typedconfig import out_of_bounds
 
 # PolicyConfig fields that are not size options of the command line (named otherwise there).
 _POLICY_SPECIAL = ("kind", "frames")
@@ -41,6 +46,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
     add_arena_option(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default 1, the fast choice when other jobs share the cores; 0: every core)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print metrics.json's summary as JSON at the end")
     p.set_defaults(func=cmd_clone)
@@ -96,11 +107,25 @@ def cmd_clone(args: argparse.Namespace) -> int:
     from opfor.clone import CloneConfig, clone
     from opfor.policies import PolicyConfig
 
+    check_out_dir(args.out)
+    check_at_least(args.frames, "--frames", 0)
     policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
     config = _fields(args, CloneConfig)
+    check_seed(config.seed)
+    for name, problem in out_of_bounds(config) + out_of_bounds(policy):
+        raise OpforError(f"--{name.replace('_', '-')} {problem}")
     arena = arena_from_args(args) if args.arena else None
+    if args.threads is not None and args.threads < 0:
+        raise OpforError(f"--threads must be at least 0, got {args.threads}")
     run = clone(
-        args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress
+        args.dataset,
+        args.out,
+        policy,
+        config,
+        arena=arena,
+        resume=args.resume,
+        progress=not args.no_progress,
+        threads=args.threads,
     )
     m = run.metrics
     if args.json:
@@ -131,7 +156,9 @@ def eval_source(
     agent: Agent
     if path.is_dir():
         from opfor.policies import PolicyAgent, arena_differences, check_spaces, load_run
+        from opfor.threads import use_torch_threads
 
+        use_torch_threads()  # one decision at a time: more threads only wait for each other
         run = load_run(path)
         arena = run.arena
         if arena_path:
@@ -154,13 +181,13 @@ def eval_source(
     else:
         behavior = load_checked_behavior(path)
         arena = load_arena(arena_path) if arena_path else ArenaConfig()
-        agent = BehaviorAgent(behavior)
-        title = f"{behavior.name} ({path})"
+        return rollout_behavior(behavior, arena, episodes, seed), f"{behavior.name} ({path})"
     return rollout(agent, arena, episodes, seed), title
 
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Score a run or a behavior and print the per-episode table and the Table-2 summary."""
+    check_seed(args.seed)
     from opfor.col.run import eval_command, is_col_run  # a Cycle-of-Learning run scores in its own task
 
     if is_col_run(args.source):
@@ -174,9 +201,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
     from opfor.policies import load_run
+    from opfor.threads import use_torch_threads
 
-    if args.check_steps < 0:
-        raise OpforError(f"--check-steps must be at least 0, got {args.check_steps}")
+    check_at_least(args.check_steps, "--check-steps", 0)
+    if Path(args.onnx).suffix != ".onnx":
+        raise OpforError(
+            Diagnostic(Location(args.onnx), "--onnx writes an ONNX model: give a file name ending in .onnx")
+        )
+    if Path(args.onnx).is_dir():
+        raise OpforError(Diagnostic(Location(args.onnx), "--onnx names a directory; give a .onnx file"))
+    use_torch_threads()
     run = load_run(args.run)
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape

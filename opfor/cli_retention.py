@@ -13,8 +13,8 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from opfor.cli_authoring import check_episodes, load_checked_behavior
-from opfor.retention.rules import format_rate, parse_retain
+from opfor.cli_authoring import check_episodes, check_out_dir, check_seed, load_checked_behavior
+from opfor.retention.rules import apply_thresholds, format_rate, load_rules, parse_retain
 
 EXIT_RULE_FAILED = 3
 
@@ -34,6 +34,13 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument("policy", metavar="POLICY", help="a policy run directory or a behavior file")
     p.add_argument(
         "--behavior", required=True, metavar="FILE", help="the authored behavior (its retention: rules)"
+    )
+    p.add_argument(
+        "--rules",
+        action="append",
+        default=[],
+        metavar="FILE",
+        help="a rules file (kind: retention) checked too, beside the behavior's own rules (repeatable)",
     )
     p.add_argument(
         "--against", metavar="OTHER", help="a second run dir or behavior file, side by side in the report"
@@ -65,13 +72,18 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def cmd_retention(args: argparse.Namespace) -> int:
     """Build and write the report; print the rule table; return 0 or 3."""
+    check_episodes(args.episodes)
+    check_seed(args.seed)
+    check_out_dir(args.out)
     from opfor.retention.report import build_report, write_report
 
-    check_episodes(args.episodes)
     thresholds = dict(parse_retain(text) for text in args.retain)
     behavior = load_checked_behavior(args.behavior)
+    rules = apply_thresholds(load_rules(behavior, args.rules), thresholds)
     if any(path and Path(path).is_dir() for path in (args.policy, args.against)):
-        _one_inference_thread()
+        from opfor.threads import use_torch_threads
+
+        use_torch_threads()  # a rollout asks for one action at a time: more threads only wait
     from opfor.retention.check import load_source
 
     def source(spec: str | None):
@@ -84,7 +96,7 @@ def cmd_retention(args: argparse.Namespace) -> int:
         arena=args.arena,
         episodes=args.episodes,
         seed=args.seed,
-        thresholds=thresholds,
+        rules=rules,
     )
     paths = write_report(report, args.out)
     for w in report.warnings:
@@ -92,15 +104,6 @@ def cmd_retention(args: argparse.Namespace) -> int:
     print_rule_table(report)
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0 if report.passed else EXIT_RULE_FAILED
-
-
-def _one_inference_thread() -> None:
-    # A rollout asks the policy for one action at a time; torch's intra-op threads only contend
-    # for that (measured on the 2-core development machine under load: 9 ms per decision with
-    # 2 threads, 0.55 ms with 1).
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def print_rule_table(report) -> None:

@@ -2,32 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import gymnasium as gym
 import numpy as np
 
-
-@dataclass(frozen=True)
-class Demonstrations:
-    """The fields of ``opfor.col.demos.Demonstrations`` (the demonstrations side's contract)."""
-
-    observations: np.ndarray
-    actions: np.ndarray
-    rewards: np.ndarray
-    next_observations: np.ndarray
-    terminated: np.ndarray
-    truncated: np.ndarray
-    episode: np.ndarray
-    observation_space: gym.spaces.Box
-    action_space: gym.spaces.Box
-    source: str
-
-    def __len__(self) -> int:
-        return len(self.observations)
-
-    def episode_returns(self) -> np.ndarray:
-        return np.bincount(self.episode, weights=self.rewards)
+from opfor.col.demos import Demonstrations
 
 
 def play(env: gym.Env, policy, episodes: int, seed: int, source: str = "test") -> Demonstrations:

@@ -129,6 +129,33 @@ def test_bad_input_gets_one_line_and_exit_1(tmp_path, capsys, argv, message):
     assert len(err.strip().splitlines()) == 1
 
 
+def test_demonstrations_that_do_not_fit_get_one_line(tmp_path, capsys):
+    from opfor.col.demos import record_demonstrations
+
+    lander = record_demonstrations("lunar-dense", tmp_path / "lander", episodes=1, progress=False)
+    (tmp_path / "empty").mkdir()
+    for task, demos, message in (
+        ("Pendulum-v1", lander, "observation"),
+        ("lunar-dense", tmp_path / "empty", str(tmp_path / "empty")),
+        ("lunar-dense", tmp_path / "missing", "missing"),
+    ):
+        argv = [
+            "col",
+            "train",
+            "--env",
+            task,
+            "--demos",
+            str(demos),
+            "--out",
+            str(tmp_path / "run"),
+            "--no-progress",
+        ]
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert message in err and "Traceback" not in err and len(err.strip().splitlines()) <= 2, err
+        assert not (tmp_path / "run").exists()
+
+
 def test_compare_refuses_what_is_not_a_run(tmp_path, capsys):
     (tmp_path / "empty").mkdir()
     assert main(["col", "compare", str(tmp_path / "empty"), "--out", str(tmp_path / "c")]) == 1

@@ -274,7 +274,7 @@ def test_rule_schema_errors_name_file_line_and_column(tmp_path, fsm):
         (6, 3, "rule 'b' has no 'threshold'"),
         (10, 16, "'threshold' must be a fraction between 0 and 1"),
         (13, 5, "rule 'd' has both 'per_episode' and 'expect'"),
-        (18, 19, "'min_triggers' must be a whole number >= 0"),
+        (18, 19, "'min_triggers' must be a whole number from 0 to"),
         (16, 29, "'relaod' is not an action (did you mean 'reload'?)"),
         (19, 3, "rule name 'bad name' may hold only"),
         (22, 6, "rule 'f' must be a mapping"),
@@ -431,9 +431,14 @@ def test_every_rule_in_the_documentation_compiles(fsm):
     # Tree examples name the reference tree's paths; parsing needs only a vocabulary and labels.
     tree = SimpleNamespace(vocabulary=VOCABULARY, labels=TREE_LABELS)
     for block in blocks:
+        diags = Diagnostics()
+        if "kind: retention" in block:  # a rules file: checked on its own, any state name accepted
+            node = load_yaml_text(block, "docs/retention.md")
+            rules = parse_rules(node["rules"], node.location, None, diags, VOCABULARY)
+            assert not diags.errors, [str(d) for d in diags.errors]
+            continue
         text = block if block.startswith("retention:") else "retention:\n" + block
         node = load_yaml_text(text, "docs/retention.md")
-        diags = Diagnostics()
         behavior = tree if "in_state(root/" in block else fsm
         rules = parse_rules(node["retention"], node.location, behavior, diags)
         assert not diags.errors, [str(d) for d in diags.errors]

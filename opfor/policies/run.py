@@ -14,6 +14,7 @@ A run dir holds:
 from __future__ import annotations
 
 import json
+import math
 import os
 import platform
 import time
@@ -109,8 +110,19 @@ def _read_json(path: Path, what: str) -> dict[str, Any]:
 def write_json_atomic(path: Path, data: Any) -> None:
     """Write JSON through a temporary file and a rename, so a reader never sees half a file."""
     tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    # JSON has no NaN or infinity: a measure that could not be taken is null, never invalid JSON.
+    tmp.write_text(json.dumps(_finite(data), indent=2, allow_nan=False) + "\n")
     os.replace(tmp, path)
+
+
+def _finite(x: Any) -> Any:
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_finite(v) for v in x]
+    return x
 
 
 def versions() -> dict[str, str]:
@@ -267,6 +279,12 @@ def load_run(path: str | Path) -> Run:
     except (OSError, SafetensorError, RuntimeError) as exc:
         raise OpforError(f"{path / 'policy.safetensors'}: cannot load the weights: {exc}") from None
     missing = [k for k in missing if not k.startswith(_BASE_ALIASES)]
+    if any(k.startswith("features_extractor.transformer.") for k in unexpected):
+        raise OpforError(
+            f"{path}: a gpt2 policy of an earlier opfor (absolute positions over whole windows); "
+            "this version's gpt2 has relative positions and local attention, and cannot run it",
+            hint="clone the dataset again: 'opfor clone DATASET --policy gpt2 --out RUN'",
+        )
     if missing or unexpected:
         raise OpforError(
             f"{path / 'policy.safetensors'}: weights do not fit policy.json "

@@ -40,6 +40,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--gamma", "ppo.gamma"),
     ("--gae-lambda", "ppo.gae_lambda"),
     ("--target-kl", "ppo.target_kl"),
+    ("--run-steps", "ppo.run_steps"),
     ("--critic-warmup-steps", "critic_warmup.steps"),
     ("--critic-warmup-lr", "critic_warmup.learning_rate"),
     ("--bc-strength", "bc.strength"),
@@ -57,6 +58,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--stochastic-eval", "eval.deterministic"),
     ("--retain", "retain.rules"),
     ("--behavior", "retain.behavior"),
+    ("--rules", "retain.rules_files"),
     ("--retain-boost", "retain.boost"),
     ("--retain-penalty", "retain.penalty"),
     ("--from-scratch", "from_scratch"),
@@ -75,6 +77,7 @@ METAVARS = {
     "--dataset": "DIR",
     "--bc-action": "ACTION",
     "--behavior": "FILE",
+    "--rules": "FILE",
     "--policy": "KIND",
     "--arena": "FILE",
 }
@@ -137,7 +140,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
 def config_from_args(args: argparse.Namespace):
     """The RefineConfig the options ask for: defaults, or the resumed run's, or --config, then the options."""
-    from opfor.refine import resume_config
+    from opfor.refinement.checkpoints import resume_config
     from opfor.refinement.config import RefineConfig, check_config, load_refine_config, with_overrides
 
     if args.config:
@@ -167,7 +170,7 @@ def _check_option(flag: str, key: str, value: Any) -> None:
 
 def cmd_refine(args: argparse.Namespace) -> int:
     """Run the refinement, print the chosen policy's test beside the authored behavior's."""
-    from opfor.refine import refine
+    from opfor.refinement.loop import refine
 
     config = config_from_args(args)
     run = refine(
