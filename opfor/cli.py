@@ -27,6 +27,7 @@ COMMAND_MODULES: dict[str, tuple[str, ...]] = {
     "opfor.refinement.cli": ("refine",),
     "opfor.cli_retention": ("retention",),
     "opfor.cli_inspect": ("inspect",),
+    "opfor.cli_experiments": ("sweep", "compare"),
     "opfor.cli_watch": ("watch",),
     "opfor.cli_col": ("col",),
 }
