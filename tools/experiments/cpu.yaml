@@ -1,7 +1,7 @@
 # The paper's comparison sized for this 2-core CPU shared with other work: every method 5 times
 # (training seeds 0-4), one run at a time on one core, tested on 20 episodes a run in both modes.
-# Measured: seed 0 of all six methods took 9 minutes of CPU (docs/results.md), so the whole
-# comparison about 45 minutes of one idle core, within 3 hours at a quarter of a core.
+# Measured: seed 0 of all six methods took 576 CPU seconds (docs/results.md), so the whole
+# comparison about 48 minutes of one idle core, within 3 hours at a quarter of a core.
 #   opfor compare tools/experiments/cpu.yaml --out runs/compare-cpu      # rerun the same to continue
 # Smaller than docs/results.md's single-seed runs (1M steps, 10 epochs, 300k decisions): a
 # 200k-step recording, 3 epochs of cloning (gpt2: 2), 50k PPO decisions (gpt2: 20k).
