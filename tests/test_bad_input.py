@@ -81,12 +81,12 @@ DEEP = [
 @pytest.mark.parametrize("where", ["condition", "rule"])
 def test_deep_and_long_expressions_are_refused_at_their_column(where, text, pos, message, tmp_path, capsys):
     path = write(tmp_path, machine(text) if where == "condition" else rule(text))
-    start = time.perf_counter()
+    start = time.process_time()
     code, _, err = run(["validate", path], capsys)
     assert code == 1
     line, col = (7, 15) if where == "condition" else (6, 13)
     located_error(err, path, line, col + pos, message)
-    assert time.perf_counter() - start < 5
+    assert time.process_time() - start < 5
 
 
 @pytest.mark.parametrize("where", ["condition", "rule"])
@@ -143,15 +143,15 @@ BOMB = "a: &a [lol, lol, lol, lol, lol, lol, lol, lol, lol]\n" + "".join(
 
 
 def bounded(args: list, capsys, seconds: float, megabytes: float) -> tuple[int, str]:
-    """Run a command; assert it took under ``seconds`` and allocated under ``megabytes`` at its peak."""
+    """Run a command; assert it used under ``seconds`` of CPU and under ``megabytes`` at its peak."""
     tracemalloc.start()
-    start = time.perf_counter()
+    start = time.process_time()
     try:
         code, _, err = run(args, capsys)
         _, peak = tracemalloc.get_traced_memory()
     finally:
         tracemalloc.stop()
-    assert time.perf_counter() - start < seconds
+    assert time.process_time() - start < seconds
     assert peak < megabytes * 2**20, f"peak {peak / 2**20:.1f} MiB"
     return code, err
 
@@ -187,9 +187,9 @@ def test_a_50_megabyte_file_is_refused_before_it_is_read(tmp_path, capsys):
 
 def test_a_file_of_too_many_values_is_refused_at_the_first_one_past_the_limit(tmp_path, capsys):
     path = write(tmp_path, "initial: a\nstates:\n  a: {action: forward}\nmany: [" + "1," * MAX_NODES + "1]\n")
-    start = time.perf_counter()
+    start = time.process_time()
     code, _, err = run(["validate", path], capsys)
-    assert time.perf_counter() - start < 10
+    assert time.process_time() - start < 10
     assert code == 1
     # value 100,001 is item 99,990 of the list: 11 values (mappings, keys, values) come before it
     located_error(err, path, 4, 8 + 2 * (MAX_NODES - 11), f"more than {MAX_NODES:,} YAML values (the limit")
@@ -366,10 +366,10 @@ def test_arguments_are_checked_before_any_work(args, message, tmp_path, capsys, 
     existing = write(tmp_path, "keep me\n", "notes.txt")
     importlib.import_module("opfor.clone")  # torch, which the parser of clone's options reads: not work
 
-    start = time.perf_counter()
+    start = time.process_time()
     code, _, err = run([a.replace("{file}", str(existing)) for a in args], capsys)
     assert code == 1 and message in err, err
-    assert time.perf_counter() - start < 3  # no rollout, no training, no recording
+    assert time.process_time() - start < 3  # no rollout, no training, no recording
     assert existing.read_text() == "keep me\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 

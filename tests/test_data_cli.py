@@ -45,8 +45,14 @@ def reference(tmp_path_factory, arena) -> Path:
 
 
 def start(args: list[str]) -> subprocess.Popen:
+    # A shell that runs the tests in the background (`make test &`, nohup) leaves SIGINT ignored,
+    # and a child would inherit that: give the recorder the Ctrl-C a user's terminal gives it.
     return subprocess.Popen(
-        [sys.executable, "-m", "opfor.cli", *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+        [sys.executable, "-m", "opfor.cli", *args],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
 
 
