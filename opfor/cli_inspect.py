@@ -47,6 +47,10 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     check_at_least(args.episode, "--episode", 0)
     if args.out is not None and Path(args.out).suffix != ".rrd":
         raise OpforError(f"--out {args.out}: a rerun recording is written as an .rrd file")
+    from opfor.col.run import inspect_command, is_col_run
+
+    if is_col_run(args.source):  # a Cycle-of-Learning run: trajectory, actions and Q(s, pi(s))
+        return inspect_command(args)
     from opfor.inspect import inspect_sources  # rerun loads only for the commands that log
 
     warnings: list[Diagnostic] = []
