@@ -621,3 +621,78 @@ def test_interveners_by_name(headless):
             make_intervener(bad, lander)
     with pytest.raises(OpforError, match="flies LunarLander"):
         make_intervener("lander-tilt", make_task_env("killbox-continuous"))
+
+
+# -- `opfor col demos` and `opfor col train --demos` as a user types them --------------------------
+def test_opfor_col_demos_as_typed(tmp_path):
+    import subprocess
+    import sys
+
+    out = tmp_path / "typed"
+    done = subprocess.run(
+        [sys.executable, "-m", "opfor.cli", "col", "demos", "--env", "lunar-dense", "--episodes", "2",
+         "--out", str(out), "--no-progress"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    assert f"{out}: 2 episodes" in done.stdout
+    assert load_demonstrations(out, make_task_env("lunar-dense")).num_episodes == 2
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--env", "lunar-dense", "--behavior", "{fsm}"], "demonstrates the kill-box"),
+        (["--env", "lunar-dense", "--episodes", "0"], "--episodes must be at least 1"),
+        (["--env", "lunar-dense", "--fps", "5"], "--fps paces a person at the keyboard"),
+        (["--env", "CartPole-v1"], "Discrete action space"),
+        (["--env", "lunar-dens"], "did you mean 'lunar-dense'"),
+        (["--env", "killbox-continuous"], "flies LunarLander"),
+        (["--env", "killbox-continuous", "--behavior", "{bad}"], "bad.yaml:6:"),
+        (["--env", "killbox-continuous", "--behavior", "{missing}"], "missing.yaml"),
+    ],
+)
+def test_opfor_col_demos_bad_input(argv, message, tmp_path, capsys, fsm_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("kind: state_machine\nname: bad\ninitial: a\nstates:\n  a:\n    action: jump\n")
+    subs = {"{fsm}": str(fsm_path), "{bad}": str(bad), "{missing}": str(tmp_path / "missing.yaml")}
+    out = tmp_path / "out"
+    code = main(["col", "demos", *[subs.get(a, a) for a in argv], "--out", str(out), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 1 and message in err and "Traceback" not in err, err
+    assert "internal error" not in err and not out.exists()
+
+
+def test_opfor_col_demos_human_headless(headless, monkeypatch, tmp_path, capsys):
+    _pressing_a_key_at_every_poll(monkeypatch, headless)
+    out = tmp_path / "h"
+    argv = [
+        "col",
+        "demos",
+        "--env",
+        "lunar-sparse",
+        "--episodes",
+        "1",
+        "--out",
+        str(out),
+        "--human",
+        "--fps",
+        "0",
+    ]
+    assert main([*argv, "--no-progress"]) == 0
+    assert load_demonstrations(out).num_episodes == 1
+
+
+def test_opfor_col_train_refuses_bad_demonstrations(dense, tmp_path, capsys):
+    (tmp_path / "empty").mkdir()
+    cases = [
+        (dense, "does not match the task's"),
+        (tmp_path / "empty", "the directory is empty"),
+        (tmp_path / "nowhere", "no such directory"),
+    ]
+    for demos, message in cases:
+        argv = ["col", "train", "--env", "killbox-continuous", "--demos", str(demos), "--steps", "200",
+                "--out", str(tmp_path / "run"), "--no-progress"]  # fmt: skip
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert message in err and str(demos) in err and "Traceback" not in err, err
