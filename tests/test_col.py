@@ -203,3 +203,34 @@ def test_the_ensemble_is_one_stacked_network_equal_to_its_members():
                 x = th.relu(th.nn.functional.layer_norm(x, (16,)) * critic.gains[i][m] + critic.shifts[i][m])
         assert th.allclose(q[m], x, atol=1e-5)
     assert th.allclose(critic(obs, act, th.tensor([3, 0])), q[[3, 0]], atol=1e-6)
+
+
+def test_online_actor_lr_applies_after_pretraining_only():
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        pendulum_demos(1),
+        seed=0,
+        online_actor_lr=1e-4,
+        learning_starts=50,
+        train_freq=50,
+        gradient_steps=1,
+        **{**TINY, "pretrain_steps": 3},
+    )
+    model.pretrain()
+    assert [g["lr"] for g in model.actor.optimizer.param_groups] == [1e-3]
+    model.learn(100)
+    assert [g["lr"] for g in model.actor.optimizer.param_groups] == [1e-4]
+    assert [g["lr"] for g in model.critic.optimizer.param_groups] == [1e-4]
+
+
+def test_the_policy_switches_mode_only_when_it_changes():
+    policy = CoL("MlpPolicy", gym.make("Pendulum-v1"), None, seed=0, **TINY).policy
+    for mode in (False, True, True, False, False):
+        policy.set_training_mode(mode)
+        assert policy.actor.training is mode and policy.critic.training is mode
+    calls = []
+    policy.actor.train = lambda mode=True: calls.append(mode)  # type: ignore[method-assign]
+    policy.set_training_mode(False)  # unchanged: no walk over the modules
+    policy.set_training_mode(True)
+    assert calls == [True]

@@ -201,3 +201,36 @@ def test_eval_and_inspect_accept_a_col_run(tmp_path, capsys):
     paths = {chunk.entity_path for chunk in reader.stream()}
     for entity in ("lander/trajectory", "lander/terrain", "actions/a0", "actions/a1", "q_pi", "reward"):
         assert f"/episode_0/{entity}" in paths, entity
+
+
+class RowwisePolicy:
+    """A deterministic policy acting on each row alone; records the batch sizes it was asked for."""
+
+    def __init__(self):
+        self.batches: list[int] = []
+
+    def predict(self, obs, deterministic=True):
+        obs = np.asarray(obs, np.float32)
+        self.batches.append(1 if obs.ndim == 1 else len(obs))
+        return np.clip(-2.0 * obs[..., 2:3] - obs[..., 0:1], -2, 2), None
+
+
+def test_lockstep_evaluation_plays_each_seed_as_one_episode_at_a_time_would():
+    import gymnasium as gym
+
+    from opfor.col.train import evaluate
+
+    seeds = [11, 12, 13, 14, 15]
+    want = []
+    for s in seeds:
+        env = gym.make("Pendulum-v1")
+        obs, _ = env.reset(seed=s)
+        total, done = 0.0, False
+        while not done:
+            obs, r, term, trunc, _ = env.step(RowwisePolicy().predict(obs)[0])
+            total, done = total + float(r), term or trunc
+        want.append(total)
+    policy = RowwisePolicy()
+    got = evaluate(policy, [gym.make("Pendulum-v1") for _ in range(2)], seeds)
+    assert np.allclose(got, want, rtol=0, atol=1e-3) and len(set(np.round(want, 3))) == 5
+    assert set(policy.batches) == {1, 2} and len(policy.batches) == 3 * 200  # chunks of 2, 2, 1

@@ -41,7 +41,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.td3.policies import TD3Policy
 
-from opfor.col.base import DemoOffPolicyAlgorithm, frozen_forward
+from opfor.col.base import DemoOffPolicyAlgorithm, ModeSwitchOnce, frozen_forward
 from opfor.col.buffers import Batch
 
 if TYPE_CHECKING:
@@ -62,6 +62,10 @@ def l2_of(weights: list[th.Tensor]) -> th.Tensor:
     return 0.5 * th.stack([(w * w).sum() for w in weights]).sum()
 
 
+class CoLPolicy(ModeSwitchOnce, TD3Policy):
+    """SB3's ``TD3Policy``, switching train/eval mode only when it changes (:class:`ModeSwitchOnce`)."""
+
+
 def default_policy_kwargs() -> dict[str, Any]:
     """The paper's networks: actor and critic of 3 hidden layers of 128 ELU units, no shared extractor."""
     return {"net_arch": [128, 128, 128], "activation_fn": th.nn.ELU, "share_features_extractor": False}
@@ -70,10 +74,11 @@ def default_policy_kwargs() -> dict[str, Any]:
 class CoL(DemoOffPolicyAlgorithm):
     """Cycle-of-Learning: a DDPG actor-critic trained on the combined BC + Q-learning loss.
 
-    :param policy: ``"MlpPolicy"`` (SB3's ``TD3Policy``) or a ``TD3Policy`` subclass
+    :param policy: ``"MlpPolicy"`` (:class:`CoLPolicy`, SB3's ``TD3Policy``) or a ``TD3Policy`` subclass
     :param env: the environment (a Box action space)
     :param demonstrations: the expert memory's first contents (:class:`~opfor.col.demos.Demonstrations`)
     :param actor_lr: Adam learning rate of the actor (paper 1e-3)
+    :param online_actor_lr: the actor's learning rate after pre-training (None: ``actor_lr``)
     :param critic_lr: Adam learning rate of the critic (paper 1e-4)
     :param buffer_size: capacity of the FIFO agent memory (paper 5e5)
     :param intervention_capacity: expert-memory rows kept for interventions beside the demonstrations
@@ -105,7 +110,7 @@ class CoL(DemoOffPolicyAlgorithm):
     :param random_warmup: act uniformly at random for the first ``learning_starts`` steps (SB3's warm-up)
     """
 
-    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": TD3Policy}
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CoLPolicy}
     policy: TD3Policy
 
     def __init__(
@@ -115,6 +120,7 @@ class CoL(DemoOffPolicyAlgorithm):
         demonstrations: Demonstrations | None = None,
         *,
         actor_lr: float = 1e-3,
+        online_actor_lr: float | None = None,
         critic_lr: float = 1e-4,
         buffer_size: int = 500_000,
         intervention_capacity: int = 100_000,
@@ -176,6 +182,7 @@ class CoL(DemoOffPolicyAlgorithm):
             support_multi_env=False,
         )
         self.actor_lr, self.critic_lr = actor_lr, critic_lr
+        self.online_actor_lr = online_actor_lr
         self.intervention_capacity = intervention_capacity
         self.expert_fraction = expert_fraction
         self.action_noise_sigma = action_noise_sigma
@@ -334,6 +341,9 @@ class CoL(DemoOffPolicyAlgorithm):
     def train(self, gradient_steps: int, batch_size: int = 512) -> None:
         """``gradient_steps`` online updates on mixed batches."""
         self.policy.set_training_mode(True)
+        if self.online_actor_lr is not None:
+            for group in self.actor.optimizer.param_groups:
+                group["lr"] = self.online_actor_lr
         sums = th.zeros(5)
         for _ in range(gradient_steps):
             self._n_updates += 1

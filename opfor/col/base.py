@@ -143,6 +143,20 @@ class DemoOffPolicyAlgorithm(OffPolicyAlgorithm):
         """Work due once the logger exists and before the first step (CoL pre-trains here)."""
 
 
+class ModeSwitchOnce:
+    """A policy mixin: ``set_training_mode`` returns at once when the mode is unchanged.
+
+    SB3 calls it on every ``predict``; walking the modules each time cost a quarter of a rollout
+    step here. These networks have no dropout or batch norm, so the mode is bookkeeping.
+    """
+
+    def set_training_mode(self, mode: bool) -> None:
+        """Set the networks' mode (a no-op when already in it)."""
+        if getattr(self, "_mode", None) is not mode:
+            super().set_training_mode(mode)  # type: ignore[misc]
+            self._mode = mode
+
+
 def frozen_forward(module: th.nn.Module, params: list[th.Tensor], *args: Any) -> Any:
     """``module(*args)`` without recording gradients for ``params`` (gradients still reach the inputs)."""
     for p in params:

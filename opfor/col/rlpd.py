@@ -29,7 +29,7 @@ from stable_baselines3.sac.policies import SACPolicy
 from torch import nn
 from torch.nn import functional as F
 
-from opfor.col.base import DemoOffPolicyAlgorithm, frozen_forward
+from opfor.col.base import DemoOffPolicyAlgorithm, ModeSwitchOnce, frozen_forward
 
 if TYPE_CHECKING:
     from opfor.col.demos import Demonstrations
@@ -87,7 +87,7 @@ class EnsembleCritic(nn.Module):
         self.train(mode)
 
 
-class RLPDPolicy(SACPolicy):
+class RLPDPolicy(ModeSwitchOnce, SACPolicy):
     """SB3's SAC policy whose critic is an :class:`EnsembleCritic` with LayerNorm."""
 
     def __init__(self, *args: Any, critic_layer_norm: bool = True, **kwargs: Any):

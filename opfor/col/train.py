@@ -50,23 +50,36 @@ EVAL_COLUMNS = [
 ]
 
 
+EVAL_LOCKSTEP = 20  # evaluation episodes played side by side, one batched forward per step
+
+
 def eval_seed(seed: int, episode: int) -> int:
     """The reset seed of evaluation episode ``episode`` of a run seeded ``seed``."""
     return int(np.random.SeedSequence([seed, episode, 0xC0]).generate_state(1)[0])
 
 
-def evaluate(model, env: gym.Env, seeds: list[int]) -> np.ndarray:
-    """Episode returns of the model's deterministic policy, one episode per reset seed."""
-    returns = np.empty(len(seeds))
-    for i, s in enumerate(seeds):
-        obs, _ = env.reset(seed=s)
-        total, done = 0.0, False
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns[i] = total
+def evaluate(model, envs: gym.Env | list[gym.Env], seeds: list[int]) -> np.ndarray:
+    """Episode returns of the model's deterministic policy, one episode per reset seed.
+
+    With several environments, ``len(envs)`` episodes run in lockstep and the policy acts for all
+    of them in one batched ``predict`` per step (SB3's per-call overhead is most of a step here).
+    A batched forward can differ from a one-row one in the last float bit, so a run always plays
+    its episodes in the same lockstep (:data:`EVAL_LOCKSTEP`) to stay reproducible.
+    """
+    envs = envs if isinstance(envs, list) else [envs]
+    returns = np.zeros(len(seeds))
+    for start in range(0, len(seeds), len(envs)):
+        chunk = list(range(start, min(start + len(envs), len(seeds))))
+        obs = {i: env.reset(seed=seeds[i])[0] for i, env in zip(chunk, envs, strict=False)}
+        live = dict(zip(chunk, envs, strict=False))
+        while live:
+            ids = list(live)
+            actions, _ = model.predict(np.stack([obs[i] for i in ids]), deterministic=True)
+            for i, action in zip(ids, actions, strict=True):
+                obs[i], reward, terminated, truncated, _ = live[i].step(action)
+                returns[i] += float(reward)
+                if terminated or truncated:
+                    del live[i]
     return returns
 
 
@@ -150,7 +163,7 @@ def make_model(
 class Evaluator:
     """Scores the model on the run's fixed evaluation episodes and keeps ``evaluations.csv``."""
 
-    env: gym.Env
+    envs: list[gym.Env]
     seeds: list[int]
     path: Path
     rows: list[dict[str, Any]]
@@ -158,7 +171,7 @@ class Evaluator:
 
     def __call__(self, model) -> dict[str, Any]:
         """Evaluate now; append and write the row."""
-        returns = evaluate(model, self.env, self.seeds)
+        returns = evaluate(model, self.envs, self.seeds)
         row = {
             "steps": int(model.num_timesteps),
             "updates": int(getattr(model, "_n_updates", 0)),
@@ -346,7 +359,7 @@ def train_run(
     if intervener is not None and spec.algorithm == "dapg":
         raise OpforError("interventions need an off-policy method (not dapg)")
     run.mkdir(parents=True, exist_ok=True)
-    eval_env = make_task_env(task)
+    eval_envs = [make_task_env(task) for _ in range(min(eval_episodes, EVAL_LOCKSTEP))]
     seeds = [eval_seed(seed, k) for k in range(eval_episodes)]
     tb = str(run / "tb")
     if resume:
@@ -389,7 +402,7 @@ def train_run(
     from stable_baselines3.common.logger import configure
 
     model.set_logger(configure(tb, ["tensorboard"]))
-    evaluator = Evaluator(eval_env, seeds, run / "evaluations.csv", rows, started)
+    evaluator = Evaluator(eval_envs, seeds, run / "evaluations.csv", rows, started)
     with _Display(steps, progress, print_lines, method, task) as display:
         if spec.uses_demos and model.pretrained_updates < model.pretrain_steps:
             model.pretrain(on_update=display.pretrain)
