@@ -55,6 +55,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--demos", metavar="DIR", help="demonstrations: a dir made by 'opfor col demos' or a Minari dataset"
     )
+    p.add_argument(
+        "--arena", metavar="PATH", help="arena YAML of killbox-continuous (default: the built-in kill-box)"
+    )
     p.add_argument("--steps", type=int, default=200_000, help="environment steps (default 200000)")
     p.add_argument(
         "--seed", type=int, default=0, help="seed of the run and of its evaluation episodes (default 0)"
@@ -133,6 +136,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         overrides=overrides,
         intervene=args.intervene,
         paper=args.paper,
+        arena=args.arena,
         resume=args.resume,
         progress=not args.no_progress and sys.stderr.isatty(),
     )

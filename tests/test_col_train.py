@@ -234,3 +234,50 @@ def test_lockstep_evaluation_plays_each_seed_as_one_episode_at_a_time_would():
     got = evaluate(policy, [gym.make("Pendulum-v1") for _ in range(2)], seeds)
     assert np.allclose(got, want, rtol=0, atol=1e-3) and len(set(np.round(want, 3))) == 5
     assert set(policy.batches) == {1, 2} and len(policy.batches) == 3 * 200  # chunks of 2, 2, 1
+
+
+def test_the_sparse_task_is_recorded_in_the_env_spec():
+    import gymnasium as gym
+
+    from opfor.col.tasks import make_task_env
+
+    env = make_task_env("lunar-sparse")
+    assert [w.name for w in env.spec.additional_wrappers] == ["SparseEpisodeReward"]
+    again = gym.make(env.spec)  # the spec alone rebuilds the sparse task
+    again.reset(seed=0)
+    rewards = []
+    while True:
+        _, r, term, trunc, info = again.step(np.zeros(2, np.float32))
+        rewards.append(r)
+        if term or trunc:
+            break
+    assert all(r == 0.0 for r in rewards[:-1]) and rewards[-1] != 0.0 and "dense_reward" in info
+
+
+def test_demos_and_train_take_the_arena_of_killbox_continuous(tmp_path, capsys):
+    from pathlib import Path
+
+    arena = tmp_path / "short.yaml"
+    text = Path("arenas/killbox.yaml").read_text().replace("episode_steps: 1000", "episode_steps: 60")
+    arena.write_text(text)
+    demos = tmp_path / "fsm"
+    argv = ["col", "demos", "--env", "killbox-continuous", "--behavior", "behaviors/killbox_fsm.yaml"]
+    assert main([*argv, "--episodes", "2", "--arena", str(arena), "--out", str(demos), "--no-progress"]) == 0
+    meta = json.loads((demos / "meta.json").read_text())
+    assert meta["arena"]["source"] == str(arena) and meta["arena"]["config"]["episode_steps"] == 60
+    assert f"--arena {arena}" in meta["recording"]["command"]
+    train = ["col", "train", "--env", "killbox-continuous", "--demos", str(demos), "--no-progress"]
+    train += ["--steps", "60", "--eval-every", "60", "--eval-episodes", "1"]
+    train += ["--set", "pretrain_steps=5", "--set", "batch_size=16", "--set", "net_arch=8"]
+    capsys.readouterr()
+    assert main([*train, "--out", str(tmp_path / "default-arena")]) == 1
+    err = capsys.readouterr().err
+    assert "recorded in another arena" in err and len(err.strip().splitlines()) == 1, err
+    assert main([*train, "--arena", str(arena), "--out", str(tmp_path / "run")]) == 0
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    assert run["arena"] == str(arena) and run["final"]["steps"] >= 60
+    capsys.readouterr()
+    lunar = ["col", "train", "--env", "lunar-dense", "--method", "ddpg", "--arena", str(arena)]
+    code = main([*lunar, "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert code == 1 and "not a kill-box" in err and len(err.strip().splitlines()) == 1, err

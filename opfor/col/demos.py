@@ -314,8 +314,11 @@ def _action_names(env: gym.Env) -> list[str]:
     return [f"a{i}" for i in range(env.action_space.shape[0])]
 
 
-def _arena_meta(env: gym.Env) -> dict[str, Any] | None:
-    """The kill-box arena's block of ``meta.json``, as a recording has it; None for other tasks."""
+def _arena_meta(env: gym.Env, arena: str | Path | None = None) -> dict[str, Any] | None:
+    """The kill-box arena's block of ``meta.json``, as a recording has it; None for other tasks.
+
+    ``arena``: the arena file the env was made from (recorded with its text), if any.
+    """
     from opfor.arena import KillBoxEnv
 
     inner = env.unwrapped
@@ -323,7 +326,7 @@ def _arena_meta(env: gym.Env) -> dict[str, Any] | None:
         return None
     from opfor.data.record import _resolve_arena
 
-    return _resolve_arena(inner.config, None)[1]
+    return _resolve_arena(arena if arena is not None else inner.config, None)[1]
 
 
 def make_demonstrator(
@@ -364,9 +367,10 @@ def _episode_bar(enabled: bool, total: int, done: int, title: str) -> tuple[Any,
     return bar, bar.add_task(title, total=total, completed=done, note="")
 
 
-def _command(task: str, out: Path, episodes: int, demonstrator: str, seed: int) -> str:
+def _command(task: str, out: Path, episodes: int, demonstrator: str, seed: int, arena: str | None) -> str:
     how = {SCRIPTED: [], HUMAN: ["--human"]}.get(demonstrator, ["--behavior", demonstrator])
     args = ["opfor", "col", "demos", "--env", task, "--episodes", str(episodes), "--out", str(out), *how]
+    args += ["--arena", arena] if arena is not None else []
     return shlex.join([*args, "--seed", str(seed)])
 
 
@@ -409,6 +413,7 @@ def record_demonstrations(
     progress: bool = True,
     resume: bool = False,
     fps: float | None = None,
+    arena: str | None = None,
 ) -> Path:
     """Play ``episodes`` whole episodes of ``task`` into the dataset directory ``out``; returns it.
 
@@ -416,6 +421,7 @@ def record_demonstrations(
     a behavior YAML path (on killbox-continuous). Episode ``k`` is reset with
     ``episode_seed(seed, k)``. Each finished shard is kept when the session stops (Ctrl-C, the
     window closed); ``resume`` plays on from the first missing episode, or extends a dataset.
+    ``arena``: an arena YAML for killbox-continuous (recorded in ``meta.json``).
     """
     from opfor.arena import episode_seed
     from opfor.data.episodes import EpisodeWriter, demonstrations_meta
@@ -423,7 +429,7 @@ def record_demonstrations(
     if episodes < 1:
         raise OpforError(f"--episodes must be at least 1, got {episodes}")
     out = Path(out)
-    env = make_task_env(task, render_mode="rgb_array") if demonstrator == HUMAN else make_task_env(task)
+    env = make_task_env(task, arena, **({"render_mode": "rgb_array"} if demonstrator == HUMAN else {}))
     demo = None
     try:
         demo = make_demonstrator(demonstrator, task, env, fps=fps)
@@ -439,9 +445,9 @@ def record_demonstrations(
             seed=seed,
             episodes=episodes,
             shard_episodes=shard_episodes,
-            command=_command(task, out, episodes, demonstrator, seed),
+            command=_command(task, out, episodes, demonstrator, seed, arena),
             behavior=getattr(demo, "behavior_meta", None),
-            arena=_arena_meta(env),
+            arena=_arena_meta(env, arena),
         )
         started = time.perf_counter()
         with EpisodeWriter(out, meta, resume=resume) as writer:
@@ -486,6 +492,9 @@ def add_demos_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="FILE",
         help="an authored kill-box behavior (YAML) demonstrates killbox-continuous (the shipped mapping)",
     )
+    parser.add_argument(
+        "--arena", metavar="PATH", help="arena YAML of killbox-continuous (default: the built-in kill-box)"
+    )
     parser.add_argument("--seed", type=int, default=0, help="seed; episode k uses episode_seed(seed, k)")
     parser.add_argument("--resume", action="store_true", help="continue an interrupted or smaller recording")
     parser.add_argument(
@@ -512,6 +521,7 @@ def demos_command(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         resume=args.resume,
         fps=args.fps,
+        arena=args.arena,
     )
     demos = load_demonstrations(out)
     returns = demos.episode_returns()
@@ -524,5 +534,9 @@ def demos_command(args: argparse.Namespace) -> int:
 
         path = export_minari(out, args.minari)
         print(f"wrote Minari dataset '{args.minari}' to {path}")
-    print(f"train on them with: opfor col train --env {args.env} --demos {out} --method col", file=sys.stderr)
+    arena = f" --arena {args.arena}" if args.arena else ""
+    print(
+        f"train on them with: opfor col train --env {args.env}{arena} --demos {out} --method col",
+        file=sys.stderr,
+    )
     return 0

@@ -18,10 +18,15 @@ from gymnasium import spaces
 from opfor.errors import OpforError, did_you_mean
 
 
-class SparseEpisodeReward(gym.Wrapper):
-    """Withholds the reward until the episode ends, then gives the episode's sum at that last step."""
+class SparseEpisodeReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
+    """Withholds the reward until the episode ends, then gives the episode's sum at that last step.
+
+    Its constructor arguments are recorded (gymnasium's ``RecordConstructorArgs``), so the env's
+    spec lists it among the wrappers and ``gym.make`` of that spec rebuilds the sparse task.
+    """
 
     def __init__(self, env: gym.Env):
+        gym.utils.RecordConstructorArgs.__init__(self)
         super().__init__(env)
         self._total = 0.0
 
@@ -84,10 +89,21 @@ def resolve_task(name: str) -> Task:
     )
 
 
-def make_task_env(name: str, **kwargs) -> gym.Env:
-    """A fresh env of task ``name``; refuses a task whose action space is not a ``Box``."""
+def make_task_env(name: str, arena: str | None = None, **kwargs) -> gym.Env:
+    """A fresh env of task ``name``; refuses a task whose action space is not a ``Box``.
+
+    ``arena``: an arena YAML for the kill-box tasks (default: the built-in kill-box).
+    """
     task = resolve_task(name)
     _register_opfor_ids(task.env_id)
+    if arena is not None:
+        if not task.env_id.startswith("opfor/KillBox"):
+            raise OpforError(
+                f"--arena {arena}: task '{name}' is not a kill-box; --arena goes with killbox-continuous"
+            )
+        from opfor.arena import load_arena
+
+        kwargs["config"] = load_arena(arena)  # a missing or malformed file: one located error
     try:
         env = gym.make(task.env_id, **kwargs)
     except gym.error.DependencyNotInstalled as exc:

@@ -279,6 +279,21 @@ def _jsonable(settings: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _check_same_arena(demos: Path, env: gym.Env) -> None:
+    """Kill-box demonstrations must come from the arena the run trains in."""
+    from opfor.col.demos import _arena_meta
+
+    here = _arena_meta(env)
+    if here is None or not (demos / "meta.json").is_file():
+        return
+    recorded = (json.loads((demos / "meta.json").read_text()).get("arena") or {}).get("sha256")
+    if recorded is not None and recorded != here["sha256"]:
+        raise OpforError(
+            f"{demos}: its demonstrations were recorded in another arena than this run's; "
+            "give the --arena they were recorded with"
+        )
+
+
 def _check_budget(steps: int, eval_every: int, eval_episodes: int) -> None:
     if steps < 1:
         raise OpforError(f"--steps must be at least 1, got {steps}")
@@ -302,6 +317,7 @@ def train_run(
     intervener=None,
     intervene: str | None = None,
     paper: bool = False,
+    arena: str | None = None,
     resume: bool = False,
     progress: bool = True,
     print_lines: bool = True,
@@ -311,7 +327,8 @@ def train_run(
     ``demos`` is a demonstrations directory or Minari id, or already loaded
     :class:`~opfor.col.demos.Demonstrations`; ``intervener`` (or the one named ``intervene``:
     ``keyboard``, ``lander-tilt[:RADIANS]``) may take over any step; ``paper`` runs
-    the paper's values where opfor's defaults depart from them (:data:`~opfor.col.methods.DEVIATIONS`).
+    the paper's values where opfor's defaults depart from them (:data:`~opfor.col.methods.DEVIATIONS`);
+    ``arena`` is an arena YAML of killbox-continuous (it must be the demonstrations' arena).
     """
     _check_budget(steps, eval_every, eval_episodes)
     th.set_num_threads(1)
@@ -332,6 +349,7 @@ def train_run(
             )
         overrides = {**meta.get("overrides", {}), **(overrides or {})}
         paper = bool(meta.get("paper", False))
+        arena = meta.get("arena", arena)
         if demos is None and meta.get("demos"):
             demos = meta["demos"]["source"]
     elif run.exists() and any(run.iterdir()):
@@ -342,7 +360,7 @@ def train_run(
         )
     if intervene is not None and intervener is not None:
         raise ValueError("give an intervener or its name, not both")
-    env = make_task_env(task, **({"render_mode": "rgb_array"} if intervene == "keyboard" else {}))
+    env = make_task_env(task, arena, **({"render_mode": "rgb_array"} if intervene == "keyboard" else {}))
     if intervene is not None:
         from opfor.col.intervention import make_intervener
 
@@ -354,12 +372,13 @@ def train_run(
         from opfor.col.demos import load_demonstrations
 
         demonstrations = load_demonstrations(demos, env)
+        _check_same_arena(Path(demos), env)
     elif spec.uses_demos:
         demonstrations = demos  # already loaded (the Python API)
     if intervener is not None and spec.algorithm == "dapg":
         raise OpforError("interventions need an off-policy method (not dapg)")
     run.mkdir(parents=True, exist_ok=True)
-    eval_envs = [make_task_env(task) for _ in range(min(eval_episodes, EVAL_LOCKSTEP))]
+    eval_envs = [make_task_env(task, arena) for _ in range(min(eval_episodes, EVAL_LOCKSTEP))]
     seeds = [eval_seed(seed, k) for k in range(eval_episodes)]
     tb = str(run / "tb")
     if resume:
@@ -391,6 +410,7 @@ def train_run(
                 "eval_every": eval_every,
                 "eval_episodes": eval_episodes,
                 "paper": paper,
+                "arena": arena,
                 "overrides": _jsonable(overrides or {}),
                 "settings": _jsonable(method_settings(spec, overrides, paper)),
                 "demos": _demos_summary(demonstrations),
