@@ -33,14 +33,6 @@ def small_arena() -> ArenaConfig:
     return replace(base, size=40.0, soldiers=replace(base.soldiers, count=20), episode_steps=200)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
-
-
 @pytest.fixture(scope="module")
 def dataset(tmp_path_factory):
     """The reference machine in the small arena: 10,400 steps, 52 episodes (some end early)."""

@@ -12,6 +12,7 @@ from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.clone import CloneConfig, clone
 from opfor.data import record_dataset
+from opfor.errors import OpforError
 from opfor.threads import resolve_threads, use_torch_threads
 
 
@@ -44,9 +45,11 @@ def test_clone_trains_on_one_thread_by_default(tmp_path, monkeypatch, fsm_path, 
     monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
     base = ArenaConfig()
     arena = replace(base, size=40.0, soldiers=replace(base.soldiers, count=6), episode_steps=50)
-    record_dataset(fsm_path, tmp_path / "ds", arena=arena, steps=300, progress=False, test_fraction=0.2)
+    # No test episodes: clone refuses the dataset, after choosing its threads (its first act).
+    record_dataset(fsm_path, tmp_path / "ds", arena=arena, steps=100, progress=False, test_fraction=0.0)
     torch.set_num_threads(2)
-    clone(tmp_path / "ds", tmp_path / "run", "mlp", CloneConfig(epochs=1, eval_steps=0), progress=False)
+    with pytest.raises(OpforError, match="cloning needs train and test episodes"):
+        clone(tmp_path / "ds", tmp_path / "run", "mlp", CloneConfig(epochs=1), progress=False)
     assert torch.get_num_threads() == 1
 
 
