@@ -12,11 +12,12 @@ on how sure the policy is, so ``mlp-fs`` is cloned for two epochs on that record
 other kinds' costs do not depend on their weights, which are fresh. In the same command, for
 each kind and N, the baseline is what ``opfor eval`` does per agent: ``PolicyAgent.act`` (torch,
 one thread) once for each of the N agents.
-Every frame is timed alone; ``_us`` is the median frame, ``_min_us`` the fastest (other jobs'
-time slices land in few frames, so both hold on a busy machine better than a block's mean).
-Prints one line ``inference KIND_N_agent_us=... KIND_N_us=... KIND_N_min_us=...
-KIND_N_speedup=... ...`` (``mlpfs`` for ``mlp-fs``; speedup = the per-agent baseline's median
-over the runtime's), then the machine's load.
+Every frame is timed alone; ``_us`` is the median frame's wall time, ``_min_us`` the fastest,
+``_cpu_us`` the median frame's CPU time on this thread (onnxruntime runs on it): what the frame
+costs a core of its own, which other jobs on the machine barely move while they stretch the wall
+time of a long frame. Prints one line ``inference KIND_N_agent_us=... KIND_N_agent_cpu_us=...
+KIND_N_us=... KIND_N_min_us=... KIND_N_cpu_us=... KIND_N_speedup=... ...`` (``mlpfs`` for
+``mlp-fs``; speedup = the per-agent baseline's CPU time over the runtime's), then the load.
 """
 
 from __future__ import annotations
@@ -56,19 +57,18 @@ def episode_frames(dataset, agents: int, frames: int) -> np.ndarray:
     return np.stack([dataset.take("obs", rows + f) for f in range(frames)])
 
 
-def frame_us(frame: Callable[[], object], seconds: float) -> tuple[float, float]:
-    """Median and fastest µs of one call of ``frame``, each call timed alone, over about ``seconds``.
-
-    Timing calls one by one keeps other jobs' time slices out of all but a few of them.
-    """
+def frame_us(frame: Callable[[], object], seconds: float) -> tuple[float, float, float]:
+    """Median and fastest wall µs of one call of ``frame``, and its median CPU µs (this thread's
+    time: what the call costs a core of its own), each call timed alone, over about ``seconds``."""
     frame()
-    times = []
+    wall, cpu = [], []
     end = time.perf_counter() + seconds
-    while len(times) < 5 or time.perf_counter() < end:
-        t0 = time.perf_counter()
+    while len(wall) < 5 or time.perf_counter() < end:
+        c0, t0 = time.thread_time(), time.perf_counter()
         frame()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)) * 1e6, min(times) * 1e6
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return float(np.median(wall)) * 1e6, min(wall) * 1e6, float(np.median(cpu)) * 1e6
 
 
 def main() -> None:
@@ -105,8 +105,9 @@ def main() -> None:
                     t = next(tick)
                     return [a.act(o) for a, o in zip(agents, pool[t % FRAMES, :n], strict=True)]
 
-                base, _ = frame_us(agent_frame, args.seconds)
+                base, _, base_cpu = frame_us(agent_frame, args.seconds)
                 fields.append(f"{name}_{n}_agent_us={base:.0f}")
+                fields.append(f"{name}_{n}_agent_cpu_us={base_cpu:.0f}")
                 for label, options in VARIANTS.get(kind, [("", {})]):
                     runtime = PolicyRuntime(path, max_agents=n, **options)
                     ids = np.array([runtime.add() for _ in range(n)])
@@ -118,10 +119,10 @@ def main() -> None:
                         checked.append(runtime.checked / n)
                         return actions
 
-                    us, fastest = frame_us(runtime_frame, args.seconds)
+                    us, fastest, cpu = frame_us(runtime_frame, args.seconds)
                     key = f"{name}{label}_{n}"
-                    fields += [f"{key}_us={us:.0f}", f"{key}_min_us={fastest:.0f}"]
-                    fields.append(f"{key}_speedup={base / us:.1f}")
+                    fields += [f"{key}_us={us:.0f}", f"{key}_min_us={fastest:.0f}", f"{key}_cpu_us={cpu:.0f}"]
+                    fields.append(f"{key}_speedup={base_cpu / cpu:.1f}")
                     if options.get("int8"):
                         fields.append(f"{key}_checked={np.mean(checked):.3f}")
     print(f"inference core={core} " + " ".join(fields) + f" load1={os.getloadavg()[0]:.1f}")
