@@ -135,7 +135,8 @@ class GPT2Base(BaseFeaturesExtractor):
         for span in reversed(self.spans):
             need.append(min(t, need[-1] + span))
         need.reverse()  # need[0]: the embeddings; need[i + 1]: the output of block i
-        is_key = (observations != 0).any(-1)[:, t - need[0] :]  # a real observation, not padding
+        # A real observation, not padding (amax: 3x cheaper than any(x != 0) on this CPU).
+        is_key = (observations.abs().amax(-1) > 0)[:, t - need[0] :]
         episode = None
         if episode_start is not None:
             episode = torch.cumsum(episode_start.long(), dim=1)[:, t - need[0] :]
@@ -145,8 +146,9 @@ class GPT2Base(BaseFeaturesExtractor):
             n_in, n_out = need[i], need[i + 1]
             keys_in = is_key[:, need[0] - n_in :]
             episode_in = None if episode is None else episode[:, need[0] - n_in :]
-            allowed = _band_keys(keys_in, episode_in, span)[:, n_in - n_out :]
-            attended, k, v = _local_attention(block.attn, block.ln_1(hidden), span, bias, allowed)
+            attended, k, v = _local_attention(
+                block.attn, block.ln_1(hidden), span, bias, keys_in, episode_in, n_out
+            )
             if cache is not None:
                 cache.append((k[:, n_in - span :], v[:, n_in - span :], keys_in[:, n_in - span :]))
             hidden = hidden[:, n_in - n_out :] + attended
@@ -225,45 +227,74 @@ def runs_of_windows(windows: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return steps, starts
 
 
-def _band(x: torch.Tensor, span: int, fill: float | bool = 0) -> torch.Tensor:
-    """``(B, T, span + 1, ...)``: for each position t the entries at t - span .. t of ``x`` (B, T, ...)
-    (``fill`` before the start), oldest first, the position itself last."""
-    t = x.shape[1]
-    pad = torch.full((x.shape[0], span, *x.shape[2:]), fill, dtype=x.dtype, device=x.device)
-    padded = torch.cat([pad, x], dim=1)
-    return torch.stack([padded[:, i : i + t] for i in range(span + 1)], dim=2)
-
-
-def _band_keys(is_key: torch.Tensor, episode: torch.Tensor | None, span: int) -> torch.Tensor:
-    """Which of the ``span + 1`` keys of each position it attends to ``(B, T, span + 1)``: real
-    observations of its episode, and always itself."""
-    allowed = _band(is_key, span, False)
-    if episode is not None:
-        allowed = allowed & (_band(episode, span, -1) == episode[:, :, None])
-    allowed[:, :, -1] = True
-    return allowed
+ATTENTION_CHUNK = 16
+"""Queries per block of the local attention: each block of 16 positions attends to its 16 + span keys."""
 
 
 def _local_attention(
-    attn, x: torch.Tensor, span: int, bias: torch.Tensor, allowed: torch.Tensor
-) -> torch.Tensor:
-    """GPT-2's attention (``attn``'s projections and scaling) of the last ``allowed.shape[1]``
-    positions of ``x`` over each one's last ``span`` steps and itself, with the per-head distance
-    ``bias`` (heads, span + 1) added to the scores.
+    attn,
+    x: torch.Tensor,
+    span: int,
+    bias: torch.Tensor,
+    is_key: torch.Tensor,
+    episode: torch.Tensor | None,
+    n: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """GPT-2's attention (``attn``'s projections and scaling) of the last ``n`` positions of ``x``
+    (B, T, E) over each one's last ``span`` steps and itself, with the per-head distance ``bias``
+    (heads, span + 1) added to the scores.
 
-    Banded rather than a masked ``T x T`` product: a long run costs what its windows' last steps do.
-    Also returns the keys and values ``(B, T, H, dim)`` of all of ``x``.
+    A position attends to itself always, and to an earlier key within ``span`` steps when it is a
+    real observation (``is_key`` (B, T)) of its own episode (``episode`` (B, T) ids, or None).
+    The queries go in blocks of :data:`ATTENTION_CHUNK`, each against its block of keys plus the
+    ``span`` before it: small matrix products instead of a ``T x T`` one (whose cost grows with the
+    run) or a band of per-position products (elementwise work and copies of every key ``span + 1``
+    times). Also returns the keys and values ``(B, T, H, dim)`` of all of ``x``.
     """
     b, t, _ = x.shape
-    n = allowed.shape[1]
     heads, dim = attn.num_heads, attn.head_dim
     q, k, v = (part.view(b, t, heads, dim) for part in attn.c_attn(x).split(attn.split_size, dim=2))
-    keys, values = _band(k, span)[:, t - n :], _band(v, span)[:, t - n :]  # (B, n, W, H, dim)
-    scores = (q[:, t - n :, None] * keys).sum(-1) * attn.scaling + bias.flip(-1).T  # (B, n, W, H)
-    scores = scores.masked_fill(~allowed[..., None], torch.finfo(scores.dtype).min)
-    weights = torch.softmax(scores, dim=2)
-    out = (weights[..., None] * values).sum(2)  # (B, n, H, dim)
-    return attn.c_proj(out.reshape(b, n, heads * dim)), k, v
+    c = min(ATTENTION_CHUNK, n)
+    blocks = -(-n // c)
+    m = blocks * c  # query slots: the last n positions, after m - n slots of padding
+    width = c + span
+
+    def key_side(z: torch.Tensor, fill) -> torch.Tensor:
+        """Positions t - m - span .. t - 1 of ``z``, ``fill`` before the start."""
+        lo = t - m - span
+        if lo >= 0:
+            return z[:, lo:]
+        return torch.cat([z.new_full((b, -lo, *z.shape[2:]), fill), z], dim=1)
+
+    queries = q[:, t - n :]
+    if m > n:
+        queries = torch.cat([queries.new_zeros(b, m - n, heads, dim), queries], dim=1)
+    queries = queries.view(b, blocks, c, heads, dim).transpose(2, 3)  # (B, blocks, H, c, dim)
+    keys = key_side(k, 0.0).unfold(1, width, c)  # (B, blocks, H, dim, width)
+    values = key_side(v, 0.0).unfold(1, width, c)
+    distance, band = _block_distances(c, span)  # (c, width): query slot minus key slot, in steps
+    allowed = band & key_side(is_key, False).unfold(1, width, c)[:, :, None, :]  # (B, blocks, c, width)
+    if episode is not None:
+        ep = key_side(episode, -1)
+        allowed = allowed & (ep.unfold(1, width, c)[:, :, None, :] == ep[:, span:].reshape(b, blocks, c, 1))
+    allowed = allowed | (distance == 0)
+    scores = torch.matmul(queries, keys) * attn.scaling + bias[:, distance.clamp(0, span)]
+    scores = scores.masked_fill(~allowed[:, :, None], torch.finfo(scores.dtype).min)
+    out = torch.matmul(torch.softmax(scores, dim=-1), values.transpose(-1, -2))  # (B, blocks, H, c, dim)
+    out = out.transpose(2, 3).reshape(b, m, heads * dim)[:, m - n :].contiguous()
+    return attn.c_proj(out), k, v
+
+
+_DISTANCES: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
+
+
+def _block_distances(c: int, span: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """For a block of ``c`` queries and its ``c + span`` keys: each pair's distance in steps, and
+    whether it lies in the attended band (0 .. span)."""
+    if (c, span) not in _DISTANCES:
+        distance = torch.arange(c)[:, None] + span - torch.arange(c + span)[None, :]
+        _DISTANCES[c, span] = distance, (distance >= 0) & (distance <= span)
+    return _DISTANCES[c, span]
 
 
 class KVCache:
