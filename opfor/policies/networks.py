@@ -291,10 +291,15 @@ _DISTANCES: dict[tuple[int, int], tuple[torch.Tensor, torch.Tensor]] = {}
 def _block_distances(c: int, span: int) -> tuple[torch.Tensor, torch.Tensor]:
     """For a block of ``c`` queries and its ``c + span`` keys: each pair's distance in steps, and
     whether it lies in the attended band (0 .. span)."""
-    if (c, span) not in _DISTANCES:
-        distance = torch.arange(c)[:, None] + span - torch.arange(c + span)[None, :]
-        _DISTANCES[c, span] = distance, (distance >= 0) & (distance <= span)
-    return _DISTANCES[c, span]
+    if (c, span) in _DISTANCES and not torch.compiler.is_compiling():
+        return _DISTANCES[c, span]
+    distance = torch.arange(c)[:, None] + span - torch.arange(c + span)[None, :]
+    pair = distance, (distance >= 0) & (distance <= span)
+    # Only plain tensors are kept: under the ONNX exporter these are fake tensors, which would
+    # turn every later eager result into a tensor subclass.
+    if type(distance) is torch.Tensor and not torch.compiler.is_compiling():
+        _DISTANCES[c, span] = pair
+    return pair
 
 
 class KVCache:
