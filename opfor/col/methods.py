@@ -65,6 +65,14 @@ DEVIATIONS: dict[str, Any] = {
     # pre-trained 240, 218 at 10k, 271 at 20k.
     "critic_lr": 5e-4,
     "tau": 0.005,
+    # With the settings above the policy still swung after the hand-over (tuning seed 101, 30
+    # evaluation episodes: pre-trained 212, then 165, 161, 218, 143 at 5k-20k steps; reported
+    # seed 4: 177, then 152 at 5k and 172 at 50k). TD3's clipped double Q (the minimum of two
+    # critics in the target) against the overestimation a single critic feeds the actor, and a
+    # slower actor once RL starts (1e-4 after pre-training at 1e-3): seed 101 pre-trained 203,
+    # then 192, 220, 239, 230, 232, 247 at 5k-30k; seed 102 164, then 210, 245, 216, 228, 233, 251.
+    "n_critics": 2,
+    "online_actor_lr": 1e-4,
 }
 
 METHODS: dict[str, Method] = {
