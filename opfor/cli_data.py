@@ -126,6 +126,13 @@ def cmd_info(args: argparse.Namespace) -> int:
         f"return: mean {r['mean']:.2f}  median {r['median']:.2f}  min {r['min']:.2f}  max {r['max']:.2f}  "
         f"std {r['std']:.2f}"
     )
+    for d in info["dagger_rounds"]:
+        console.print(
+            f"DAgger round {d['round']}: {d['steps']:,} steps of {d['episodes']} episodes played by "
+            f"{d['policy']} ({d['run']}, beta {d['beta']:g}), labelled by the behavior; the policy chose "
+            f"the behavior's action at {100 * d['agreement_in_round']:.1f}% of them; mean return "
+            f"{d['mean_return']:.2f}; {d['shards']} shards"
+        )
     console.print(
         f"split: {s['train_episodes']} train episodes ({s['train_steps']:,} steps), "
         f"{s['test_episodes']} test episodes ({s['test_steps']:,} steps), "

@@ -40,6 +40,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_fields(p, CloneConfig, "training")
     _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
     add_arena_option(p)
+    _add_dagger_options(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print metrics.json's summary as JSON at the end")
@@ -86,6 +87,44 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tu
         )
 
 
+def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
+    """``--dagger ROUNDS`` and ``--dagger-*`` for the other DaggerConfig fields (opfor.dagger)."""
+    from opfor.dagger import DaggerConfig
+
+    group = parser.add_argument_group("DAgger (label the policy's own trajectories with the behavior)")
+    hints = typing.get_type_hints(DaggerConfig)
+    for f in dataclasses.fields(DaggerConfig):
+        flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
+        doc = f"{f.metadata['doc']} (default {f.default})"
+        if f.name == "sample":
+            group.add_argument(
+                "--dagger-argmax",
+                dest="dagger_sample",
+                action="store_false",
+                help="the rounds play the policy's most probable action (default: they sample it)",
+            )
+        else:
+            group.add_argument(
+                flag, dest=f"dagger_{f.name}", type=hints[f.name], default=f.default, metavar="N", help=doc
+            )
+
+
+def _dagger_config(args: argparse.Namespace):
+    from opfor.dagger import DaggerConfig
+
+    cfg = DaggerConfig(
+        **{f.name: getattr(args, f"dagger_{f.name}") for f in dataclasses.fields(DaggerConfig)}
+    )
+    for f in dataclasses.fields(cfg):
+        lo, hi, value = f.metadata.get("min"), f.metadata.get("max"), getattr(cfg, f.name)
+        flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
+        if lo is not None and value < lo:
+            raise OpforError(f"{flag} must be at least {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise OpforError(f"{flag} must be at most {hi}, got {value}")
+    return cfg
+
+
 def _fields(args: argparse.Namespace, cls: type, **extra):
     names = [f.name for f in dataclasses.fields(cls)]
     return cls(**{n: getattr(args, n) for n in names if n not in extra}, **extra)
@@ -99,9 +138,30 @@ def cmd_clone(args: argparse.Namespace) -> int:
     policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
     config = _fields(args, CloneConfig)
     arena = arena_from_args(args) if args.arena else None
-    run = clone(
-        args.dataset, args.out, policy, config, arena=arena, resume=args.resume, progress=not args.no_progress
-    )
+    dagger = _dagger_config(args)
+    if dagger.rounds:
+        from opfor.dagger import dagger_clone
+
+        run = dagger_clone(
+            args.dataset,
+            args.out,
+            policy,
+            config,
+            dagger,
+            arena=arena,
+            resume=args.resume,
+            progress=not args.no_progress,
+        )
+    else:
+        run = clone(
+            args.dataset,
+            args.out,
+            policy,
+            config,
+            arena=arena,
+            resume=args.resume,
+            progress=not args.no_progress,
+        )
     m = run.metrics
     if args.json:
         from opfor.cli import print_json

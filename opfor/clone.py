@@ -315,8 +315,12 @@ def clone(
     resume: bool = False,
     progress: bool = True,
     on_epoch: EpochHook | None = None,
+    init: OpforPolicy | None = None,
 ) -> Run:
-    """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``."""
+    """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
+
+    ``init`` starts from that policy's weights instead of fresh ones (a DAgger refit).
+    """
     if isinstance(dataset, str | Path):
         dataset = load_dataset(dataset)
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
@@ -334,6 +338,8 @@ def clone(
 
     torch.manual_seed(cfg.seed)
     net = build_policy(policy_cfg, dataset.observation_space, dataset.action_space, cfg.lr)
+    if init is not None:
+        net.load_state_dict(init.state_dict())
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5)
     source = WindowSource(dataset, policy_cfg.frames, cfg.gamma)
     train_rows = source.rows(dataset.train_episodes)
@@ -515,7 +521,8 @@ def _open_out(out: Path, identity: dict[str, Any], resume: bool) -> dict[str, An
         raise OpforError(
             f"{out}: holds an unfinished clone", hint="add --resume to continue it, or choose another --out"
         )
-    if out.exists() and not ckpt.exists() and any(p.name != "tb" for p in out.iterdir()):
+    # "dagger": a DAgger clone's intermediate fits (opfor.dagger), the last fit being this run.
+    if out.exists() and not ckpt.exists() and any(p.name not in ("tb", "dagger") for p in out.iterdir()):
         raise OpforError(f"{out}: exists and is not a run directory", hint="choose another --out")
     out.mkdir(parents=True, exist_ok=True)
     if not ckpt.exists():

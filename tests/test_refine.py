@@ -398,12 +398,12 @@ def test_retention_penalty_charges_exactly_the_violating_decisions(tmp_path):
     """Starting forward without a reload costs the penalty; with one it costs nothing."""
     from opfor.arena import ACTIONS, KillBoxEnv
     from opfor.policies.history import HistoryWrapper
-    from opfor.refinement.penalty import RetentionPenalty, penalised_rules
+    from opfor.refinement.costs import RuleCosts, penalised_rules
 
     behavior, rules = _rules(FSM)
     kept = penalised_rules([r for r in rules if r.name == "reload-on-forward"])
     plain = HistoryWrapper(KillBoxEnv(config=ARENA), 4)
-    charged = RetentionPenalty(HistoryWrapper(KillBoxEnv(config=ARENA), 4), kept, behavior, 5.0, ARENA)
+    charged = RuleCosts(HistoryWrapper(KillBoxEnv(config=ARENA), 4), kept, behavior, 5.0, ARENA)
     script = ["turn_left", "forward", "reload", "forward", "turn_left", "forward", "forward"]
     plain.reset(seed=3)
     charged.reset(seed=3)
@@ -418,7 +418,7 @@ def test_retention_penalty_charges_exactly_the_violating_decisions(tmp_path):
 
 
 def test_retention_penalty_refuses_rules_it_cannot_check_as_they_happen(tmp_path):
-    from opfor.refinement.penalty import penalised_rules
+    from opfor.refinement.costs import penalised_rules
 
     text = FSM.read_text() + (
         "\n  reload-when-empty:\n    when: magazine_empty\n    expect: within(3, action == reload)\n"

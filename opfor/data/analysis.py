@@ -142,6 +142,16 @@ def dataset_info(ds: Dataset) -> dict[str, Any]:
             "test_steps": test_steps,
         },
         "recording": meta.get("timing"),
+        # DAgger rounds added to the recording (opfor clone --dagger): steps the behavior labelled
+        # on a policy's own trajectories, in shards of their own.
+        "dagger_rounds": [
+            {
+                k: r.get(k)
+                for k in ("round", "policy", "run", "beta", "episodes", "steps", "agreement_in_round")
+            }
+            | {"mean_return": r["returns"]["mean"], "shards": len(r["shards"])}
+            for r in meta.get("dagger", {}).get("rounds", [])
+        ],
     }
 
 

@@ -604,6 +604,11 @@ def record_dataset(
                 hint="pass --resume to continue or extend it, or choose another --out",
             )
         old = read_meta(out)
+        if old.get("dagger"):  # opfor clone --dagger added rounds the recorder would drop
+            raise OpforError(
+                Diagnostic(Location(str(out)), "holds DAgger rounds; a dataset with rounds is not extended"),
+                hint="record into another --out",
+            )
         _refuse_mismatch(out, old, meta)
     elif out.exists() and any(p.name != ".lock" for p in out.iterdir()):
         raise OpforError(

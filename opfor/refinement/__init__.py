@@ -4,9 +4,11 @@ One module per idea:
 
 - :mod:`~opfor.refinement.loop`: :func:`refine` and the training loop (evaluation points, checkpoints);
 - :mod:`~opfor.refinement.plan`: what a run works with (source, arena, dataset, behavior, rules);
-- :mod:`~opfor.refinement.model`: the PPO model built for it (arenas, penalty, clone weights, BC);
+- :mod:`~opfor.refinement.model`: the PPO model built for it (arenas, costs, clone weights, BC, constraint);
 - :mod:`~opfor.refinement.ppo`: :class:`RefinePPO` (critic warm-up, interleaved BC), :class:`BCRegulariser`;
-- :mod:`~opfor.refinement.penalty`: the retention penalty on the training reward;
+- :mod:`~opfor.refinement.online`: per-decision rules checked as an episode runs;
+- :mod:`~opfor.refinement.costs`: the rules' costs during training, and the retention penalty;
+- :mod:`~opfor.refinement.constraint`: retention as a constraint (PID-Lagrangian multipliers);
 - :mod:`~opfor.refinement.evaluation`: :class:`EvalPoint`, :class:`Evaluator`, the gate :func:`choose`, tests;
 - :mod:`~opfor.refinement.checkpoints`: resumable checkpoints and what resuming requires;
 - :mod:`~opfor.refinement.config`: :class:`RefineConfig` and its YAML loader;

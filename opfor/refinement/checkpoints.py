@@ -99,6 +99,7 @@ class Checkpoints:
         aux = {
             "critic_optimizer": model.critic_optimizer.state_dict(),
             "bc": model.bc.state_dict() if model.bc is not None else None,
+            "constraint": model.constraint.state_dict() if model.constraint is not None else None,
         }
         tmp = self.dir / (files["aux"] + ".tmp")
         torch.save(aux, tmp)
@@ -127,6 +128,8 @@ class Checkpoints:
         model.critic_optimizer.load_state_dict(aux["critic_optimizer"])
         if model.bc is not None and aux.get("bc") is not None:
             model.bc.load_state_dict(aux["bc"])
+        if model.constraint is not None and aux.get("constraint") is not None:
+            model.constraint.load_state_dict(aux["constraint"])
         model.num_timesteps = int(state["num_timesteps"])
         model._n_updates = int(state["n_updates"])
         self.remove_stale(

@@ -59,19 +59,28 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--behavior", "retain.behavior"),
     ("--retain-boost", "retain.boost"),
     ("--retain-penalty", "retain.penalty"),
+    ("--gate-only", "retain.constrain"),
+    ("--shield", "shield"),
+    ("--cost-gamma", "constraint.cost_gamma"),
+    ("--lambda-init", "constraint.lambda_init"),
+    ("--lagrange-ki", "constraint.ki"),
+    ("--lagrange-kp", "constraint.kp"),
+    ("--lagrange-kd", "constraint.kd"),
     ("--from-scratch", "from_scratch"),
     ("--policy", "policy.kind"),
     ("--frames", "policy.frames"),
     ("--arena", "arena"),
 )
-NEGATIVE = {"--stochastic-eval", "--constant-lr"}  # boolean options that switch their setting off
+NEGATIVE = {"--stochastic-eval", "--constant-lr", "--gate-only"}  # boolean options that switch it off
 NEGATIVE_HELP = {
+    "--gate-only": "only gate on the --retain rules: do not make them constraints of PPO's objective",
     "--stochastic-eval": "sample the evaluations' actions (seeded) instead of taking the most probable",
     "--constant-lr": "keep the learning rate constant instead of decaying it to 0",
 }
 METAVARS = {
     "--select": "best|last",
     "--retain": "RULE>=X",
+    "--shield": "RULE",
     "--dataset": "DIR",
     "--bc-action": "ACTION",
     "--behavior": "FILE",

@@ -93,7 +93,9 @@ class EvalConfig:
 class RetainConfig:
     """The retention gate: rules the chosen policy must meet at its evaluation point."""
 
-    rules: list[str] = field([], "requirements RULE>=X on the behavior's retention: rules")
+    rules: list[str] = field(
+        [], "requirements RULE>=X on the behavior's retention: rules (gated; per-decision ones constrained)"
+    )
     behavior: str = field("", "behavior file whose rules are checked; empty: the dataset's behavior")
     boost: float = field(
         0.0, "BC strength used while the last evaluation failed a requirement; 0: no boost", min=0.0
@@ -103,6 +105,35 @@ class RetainConfig:
         "training reward taken off each decision that breaks a per-decision requirement; 0: none",
         min=0.0,
     )
+    constrain: bool = field(
+        True, "make the per-decision requirements constraints of PPO's objective; false: the gate only"
+    )
+
+
+@dataclass(frozen=True)
+class ConstraintConfig:
+    """Constrained PPO: a PID-Lagrangian multiplier per per-decision --retain rule (Stooke et al. 2020).
+
+    Once per rollout each rule's error e = violation rate - (1 - threshold) updates its multiplier
+    lambda = max(0, I + kp * P + kd * D): I <- max(0, I + ki * e), P the moving average of e, D the
+    positive part of that average's rise over ``d_delay`` rollouts. kp = kd = 0 is the plain
+    Lagrangian step lambda <- max(0, lambda + ki * e).
+    """
+
+    ki: float = field(1.0, "integral gain: the plain Lagrangian step size per rollout", min=0.0)
+    kp: float = field(0.0, "proportional gain, on the moving average of the error", min=0.0)
+    kd: float = field(0.0, "derivative gain, on the rise of the error's moving average", min=0.0)
+    d_delay: int = field(10, "rollouts over which the derivative term measures the rise", min=1)
+    ema: float = field(0.9, "weight of the past in the error's moving averages (P and D)", min=0.0, max=0.999)
+    lambda_init: float = field(0.0, "each multiplier's value before the first rollout", min=0.0)
+    cost_gamma: float = field(
+        0.0,
+        "discount of the rules' costs (0: a cost steers only the decision that breaks the rule)",
+        min=0.0,
+        max=1.0,
+    )
+    cost_gae_lambda: float = field(0.95, "GAE lambda of the cost advantages", min=0.0, max=1.0)
+    learning_rate: float = field(1e-3, "Adam learning rate of the cost value heads", min=0.0)
 
 
 @dataclass(frozen=True)
@@ -128,6 +159,12 @@ class RefineConfig:
     bc: BCConfig = field(BCConfig(), "auxiliary behavior cloning")
     eval: EvalConfig = field(EvalConfig(), "evaluation points and the final test")
     retain: RetainConfig = field(RetainConfig(), "retention gate")
+    shield: list[str] = field(
+        [], "per-decision rules a shield enforces in training, evaluation and test (the behavior's)"
+    )
+    constraint: ConstraintConfig = field(
+        ConstraintConfig(), "the retention constraint's multipliers and costs"
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict (the inverse of :func:`config_from_dict`)."""

@@ -37,6 +37,13 @@ CSV_COLUMNS = {
     "wall_hits": "wall_hits",
 }
 
+# evaluations.csv column prefix for each constraint figure of a point (one column per constrained rule)
+CONSTRAINT_COLUMNS = {"lambda": "lambda", "violation": "violation_rate", "cost": "cost"}
+
+
+def _cell(x: float | None) -> str:
+    return "" if x is None else f"{x:.4f}"
+
 
 @dataclass
 class EvalPoint:
@@ -48,6 +55,8 @@ class EvalPoint:
     bc_strength: float = 0.0
     seconds: float = 0.0
     checkpoint: str | None = None  # the weights' file while the gate may still choose this point
+    # constrained rule -> lambda now, training violation rate and cost per decision since the last point
+    constraint: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     @property
     def mean(self) -> float:
@@ -78,6 +87,7 @@ class EvalPoint:
             "bc_strength": self.bc_strength,
             "seconds": self.seconds,
             "checkpoint": self.checkpoint,
+            "constraint": self.constraint,
         }
 
     @classmethod
@@ -90,6 +100,7 @@ class EvalPoint:
             bc_strength=float(data["bc_strength"]),
             seconds=float(data["seconds"]),
             checkpoint=data.get("checkpoint"),
+            constraint=dict(data.get("constraint") or {}),
         )
 
 
@@ -116,10 +127,12 @@ class Evaluator:
         behavior: Behavior | None = None,
         rules: list | None = None,
         deterministic: bool = True,
+        shield: list | None = None,
     ):
         self.arena, self.episodes, self.seed = arena, episodes, seed
         self.behavior, self.rules = behavior, rules or []
         self.deterministic = deterministic
+        self.shield = shield or []
 
     def __call__(self, policy: OpforPolicy, path: Path) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
         """The Table-2 summary of the episodes' returns and each rule's verdict."""
@@ -127,9 +140,14 @@ class Evaluator:
         policy.set_training_mode(False)
         # Sampled actions draw from a generator seeded by the evaluation seed: same seeds, same episodes.
         agent = policy_agent(policy, self.arena, path, self.deterministic, self.seed)
+        if self.shield:
+            from opfor.refinement.shield import ShieldedAgent
+
+            agent = ShieldedAgent(agent, self.behavior, self.shield)
         try:
             if not self.rules:
-                return summarize(rollout(agent, self.arena, self.episodes, self.seed)), {}
+                summary = summarize(rollout(agent, self.arena, self.episodes, self.seed))
+                return self._with_shield(summary, agent), {}
             from opfor.retention import evaluate_retention
 
             result = evaluate_retention(
@@ -146,13 +164,29 @@ class Evaluator:
                 }
                 for r in result.rules
             }
-            return result.summary, verdicts
+            return self._with_shield(result.summary, agent), verdicts
         finally:
             policy.set_training_mode(was_training)
 
+    def _with_shield(self, summary: dict[str, float], agent) -> dict[str, float]:
+        if not self.shield:
+            return summary
+        stats = agent.stats.to_json()
+        return {
+            **summary,
+            "shield_overrides": stats["overrides"],
+            "shield_override_rate": stats["override_rate"],
+        }
+
 
 def final_tests(
-    policy: OpforPolicy, path: Path, arena: ArenaConfig, behavior: Behavior | None, rules: list, e: EvalConfig
+    policy: OpforPolicy,
+    path: Path,
+    arena: ArenaConfig,
+    behavior: Behavior | None,
+    rules: list,
+    e: EvalConfig,
+    shield: list | None = None,
 ) -> dict[bool, dict[str, Any]]:
     """The chosen policy's test on ``e.final_episodes`` of ``e.final_seed``, keyed by ``deterministic``.
 
@@ -161,7 +195,7 @@ def final_tests(
     """
     tests = {}
     for deterministic in (e.deterministic, not e.deterministic):
-        test_eval = Evaluator(arena, e.final_episodes, e.final_seed, behavior, rules, deterministic)
+        test_eval = Evaluator(arena, e.final_episodes, e.final_seed, behavior, rules, deterministic, shield)
         summary, verdicts = test_eval(policy, path)
         tests[deterministic] = {
             "episodes": e.final_episodes,
@@ -239,7 +273,11 @@ def choose(points: list[EvalPoint], select: str = "best") -> Selection:
 def write_evaluations_csv(path: Path, points: list[EvalPoint]) -> None:
     """Write every evaluation point as one row of ``evaluations.csv`` (tmp + rename)."""
     rule_names = list(dict.fromkeys(name for p in points for name in p.rules))
+    constrained = list(dict.fromkeys(name for p in points for name in p.constraint))
     header = ["steps", "episodes", *CSV_COLUMNS.values(), *(f"rate:{n}" for n in rule_names)]
+    header += [f"{key}:{n}" for n in constrained for key in CONSTRAINT_COLUMNS]
+    shielded = any("shield_override_rate" in p.summary for p in points)
+    header += ["shield_override_rate"] if shielded else []
     header += ["passed", "bc_strength", "seconds"]
     buf = io.StringIO()
     writer = csv.writer(buf, lineterminator="\n")
@@ -252,6 +290,12 @@ def write_evaluations_csv(path: Path, points: list[EvalPoint]) -> None:
                 int(p.summary["episodes"]),
                 *(f"{p.summary[c]:.4f}" for c in CSV_COLUMNS),
                 *("" if r is None else f"{r:.4f}" for r in rates),
+                *(
+                    _cell(p.constraint.get(n, {}).get(key))
+                    for n in constrained
+                    for key in CONSTRAINT_COLUMNS.values()
+                ),
+                *([_cell(p.summary.get("shield_override_rate"))] if shielded else []),
                 int(p.passed),
                 f"{p.bc_strength:.4f}",
                 f"{p.seconds:.1f}",

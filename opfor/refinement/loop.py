@@ -83,8 +83,18 @@ class _Callback(BaseCallback):
         self.refinement.boundary()
 
     def _on_step(self) -> bool:
+        constraint = self.model.constraint
+        if constraint is not None:
+            pos = self.model.rollout_buffer.pos  # where SB3 stores this step, right after the callback
+            constraint.on_step(pos, self.locals["infos"], self.locals["dones"], self.model.policy)
         self.refinement.progress.step(self.model.num_timesteps, self.refinement.status())
         return True
+
+    def _on_rollout_end(self) -> None:
+        constraint = self.model.constraint
+        if constraint is not None:
+            constraint.end_rollout(self.model)
+            constraint.log(self.model.logger)
 
 
 class Refinement:
@@ -112,10 +122,14 @@ class Refinement:
         else:
             self.checkpoints.remove_stale(keep=set())
         e = cfg.eval
-        self.evaluator = Evaluator(plan.arena, e.episodes, e.seed, plan.behavior, plan.rules, e.deterministic)
+        self.evaluator = Evaluator(
+            plan.arena, e.episodes, e.seed, plan.behavior, plan.rules, e.deterministic, plan.shield
+        )
         self.next_eval = 0 if not self.points else (self.points[-1].steps // e.every + 1) * e.every
         self.next_checkpoint = (start // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
         self.t0 = time.perf_counter()
+        for name, why in plan.gated_only.items():
+            self.progress.print(f"{name}: gated, not constrained: {why}")
 
     def status(self) -> str:
         """Short text for the progress bar."""
@@ -123,7 +137,14 @@ class Refinement:
             return ""
         best = max(p.mean for p in self.points)
         warm = "  critic warm-up" if self.model.warming_up else ""
-        return f"eval {self.points[-1].mean:.1f}  best {best:.1f}{warm}"
+        lambdas = ""
+        if self.model.constraint is not None and self.model.constraint.last:
+            c = self.model.constraint
+            lambdas = "".join(
+                f"  λ {name} {lam:.2f} ({100 * rate:.1f}% broken)"
+                for name, lam, rate in zip(c.names, c.last["lambda"], c.last["violation_rate"], strict=True)
+            )
+        return f"eval {self.points[-1].mean:.1f}  best {best:.1f}{warm}{lambdas}"
 
     def boundary(self) -> None:
         """At a rollout boundary: evaluate and checkpoint when due."""
@@ -146,7 +167,8 @@ class Refinement:
         model, t = self.model, self.model.num_timesteps
         summary, rules = self.evaluator(model.policy, self.out)
         strength = model.bc.strength(t) if model.bc is not None else 0.0
-        point = EvalPoint(t, summary, rules, strength, self.seconds())
+        constraint = model.constraint.report() if model.constraint is not None else {}
+        point = EvalPoint(t, summary, rules, strength, self.seconds(), constraint=constraint)
         self.points.append(point)
         self.checkpoints.keep_candidate(model.policy, point, self.points, self.cfg.select)
         if model.bc is not None and self.cfg.retain.boost > 0:
@@ -158,6 +180,9 @@ class Refinement:
             for name, r in rules.items():
                 if r["rate"] is not None:
                     model.logger.record(f"retention/{name}", r["rate"])
+            for name, c in constraint.items():
+                if c["violation_rate"] is not None:
+                    model.logger.record(f"constraint/eval_violation_rate/{name}", c["violation_rate"])
             model.logger.dump(step=t)
         self.progress.evaluation(point)
         if self.on_eval is not None:
@@ -197,7 +222,9 @@ class Refinement:
         selection = choose(self.points, cfg.select)
         self.checkpoints.load_weights(model.policy, selection.point)
         model.policy.set_training_mode(False)
-        tests = final_tests(model.policy, self.out, plan.arena, plan.behavior, plan.rules, cfg.eval)
+        tests = final_tests(
+            model.policy, self.out, plan.arena, plan.behavior, plan.rules, cfg.eval, plan.shield
+        )
         test = tests[cfg.eval.deterministic]
         reference = None
         if plan.behavior is not None:
@@ -215,6 +242,12 @@ class Refinement:
             "seconds": train_seconds,
             "steps_per_s": model.num_timesteps / max(1e-9, train_seconds),
             "selection": {**selection.to_json(), "select": cfg.select, "requirements": cfg.retain.rules},
+            "constraint": {
+                "rules": [r.name for r in plan.constrained],
+                "gated_only": plan.gated_only,
+                "settings": cfg.to_dict()["constraint"] if plan.constrained else None,
+                "at_selection": selection.point.constraint,
+            },
             "test": test,
             "test_retention": test["retention"],
             "test_other_mode": tests[not cfg.eval.deterministic],

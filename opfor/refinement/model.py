@@ -32,7 +32,7 @@ def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
         arena=plan.arena,
         seed=seed,
         subprocess=cfg.subprocess,
-        wrapper=_penalty_wrapper(plan),
+        wrapper=_wrapper(plan),
     )
     p = cfg.ppo
     model = RefinePPO(
@@ -64,23 +64,43 @@ def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
         model.policy.load_state_dict(plan.source.policy.state_dict())
     if plan.dataset is not None:
         model.bc = _regulariser(plan, model.policy)
+    if plan.constrained:
+        from opfor.refinement.constraint import RetentionConstraint
+
+        model.constraint = RetentionConstraint(
+            plan.constrained, model.policy, cfg.constraint, p.n_steps, cfg.envs, p
+        )
     return model
 
 
-def _penalty_wrapper(plan: Plan) -> Callable | None:
-    cfg = plan.config
-    if cfg.retain.penalty <= 0:
-        return None
-    from opfor.refinement.penalty import RetentionPenalty, penalised_rules
+def _wrapper(plan: Plan) -> Callable | None:
+    """The arena's wrappers: the rules' costs inside, the shield outside (costs see what is taken)."""
+    costs = _costs_wrapper(plan)
+    if not plan.shield:
+        return costs
+    from opfor.refinement.shield import ShieldWrapper
 
-    rules = penalised_rules(plan.rules)
-    if not rules:
-        raise OpforError(
-            "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
-            hint="name a per-decision rule (one with when/expect) in --retain",
-        )
+    behavior, rules, arena = plan.behavior, plan.shield, plan.arena
+    return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena)
+
+
+def _costs_wrapper(plan: Plan) -> Callable | None:
+    """The wrapper that reports the rules' costs (and takes the penalty off the reward), if any."""
+    cfg = plan.config
+    if cfg.retain.penalty <= 0 and not plan.constrained:
+        return None
+    from opfor.refinement.costs import RuleCosts, penalised_rules
+
+    rules = plan.constrained
+    if cfg.retain.penalty > 0:
+        rules = penalised_rules(plan.rules)
+        if not rules:
+            raise OpforError(
+                "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
+                hint="name a per-decision rule (one with when/expect) in --retain",
+            )
     behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
-    return lambda env: RetentionPenalty(env, rules, behavior, penalty, arena)
+    return lambda env: RuleCosts(env, rules, behavior, penalty, arena)
 
 
 def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:

@@ -7,7 +7,7 @@ behavior that cannot be found or a ``--retain`` rule that does not exist is an e
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,7 @@ from opfor.behavior import Behavior, load_behavior
 from opfor.errors import OpforError
 from opfor.policies import PolicyConfig, Run, load_run
 from opfor.refinement.config import RefineConfig
+from opfor.refinement.online import decision_time_problem
 
 
 @dataclass
@@ -30,6 +31,9 @@ class Plan:
     dataset: Any  # opfor.data.Dataset for the BC loss, or None
     behavior: Behavior | None  # the authored behavior: shadow of the gate, reference of the test
     rules: list  # the --retain requirements (opfor.retention.Rule), thresholds applied
+    constrained: list = field(default_factory=list)  # the rules PPO is constrained by
+    gated_only: dict[str, str] = field(default_factory=dict)  # rule -> why it is only gated
+    shield: list = field(default_factory=list)  # the rules the shield enforces
 
 
 def resolve_source(
@@ -62,7 +66,21 @@ def make_plan(source: Run | None, out: Path, cfg: RefineConfig) -> Plan:
     dataset = _bc_dataset(source, cfg, arena) if cfg.bc.strength > 0 or cfg.retain.boost > 0 else None
     behavior = _behavior(source, cfg, dataset)
     rules = _requirements(behavior, cfg) if cfg.retain.rules else []
-    return Plan(cfg, out, source, arena, policy_config, dataset, behavior, rules)
+    constrained, gated_only = [], {}
+    if cfg.retain.constrain:
+        for rule in rules:
+            if problem := decision_time_problem(rule):
+                gated_only[rule.name] = problem
+            else:
+                constrained.append(rule)
+    shield = []
+    if cfg.shield:
+        from opfor.refinement.shield import shield_rules
+
+        shield = shield_rules(behavior, cfg.shield)
+    return Plan(
+        cfg, out, source, arena, policy_config, dataset, behavior, rules, constrained, gated_only, shield
+    )
 
 
 def dataset_provenance(source: Run | None) -> dict[str, Any]:
@@ -103,9 +121,10 @@ def _behavior(source: Run | None, cfg: RefineConfig, dataset) -> Behavior | None
     path = (recorded or {}).get("path")
     if path and Path(path).is_file():
         return load_behavior(path, VOCABULARY)
-    if cfg.retain.rules:
+    if cfg.retain.rules or cfg.shield:
+        option = "--retain" if cfg.retain.rules else "--shield"
         raise OpforError(
-            "--retain checks the rules of the authored behavior, and "
+            f"{option} checks the rules of the authored behavior, and "
             + (f"the recorded one ({path}) is not on disk" if path else "this run names none"),
             hint="give the behavior file with --behavior FILE",
         )

@@ -138,11 +138,12 @@ class RefinePPO(PPO):
         super().__init__(*args, **kwargs)
         self.critic_warmup_steps = critic_warmup_steps
         self.bc: BCRegulariser | None = None
+        self.constraint = None  # opfor.refinement.constraint.RetentionConstraint, driven by the loop
         params = [*self.policy.mlp_extractor.value_net.parameters(), *self.policy.value_net.parameters()]
         self.critic_optimizer = torch.optim.Adam(params, lr=critic_warmup_lr, eps=1e-5)
 
     def _excluded_save_params(self) -> list[str]:
-        return [*super()._excluded_save_params(), "bc", "critic_optimizer"]
+        return [*super()._excluded_save_params(), "bc", "critic_optimizer", "constraint"]
 
     @property
     def warming_up(self) -> bool:

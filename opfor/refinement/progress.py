@@ -20,6 +20,11 @@ def eval_line(point: EvalPoint) -> str:
     for name, r in point.rules.items():
         rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.1f}%"
         line += f"  {name} {rate}{'' if r['passed'] else ' FAIL'}"
+    if "shield_override_rate" in s:
+        line += f"  shield overrides {100 * s['shield_override_rate']:.2f}%"
+    for name, c in point.constraint.items():
+        broken = "n/a" if c["violation_rate"] is None else f"{100 * c['violation_rate']:.1f}%"
+        line += f"  λ {name} {c['lambda']:.2f} (training: {broken} broken)"
     if point.bc_strength:
         line += f"  bc {point.bc_strength:.3g}"
     return line

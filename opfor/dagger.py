@@ -1,0 +1,349 @@
+"""DAgger (Ross, Gordon & Bagnell, AISTATS 2011): clones that hold up on their own trajectories.
+
+A clone is trained on the states the authored behavior visits; acting on its own, it drifts into
+states the behavior never showed it, and its errors compound there (the one-observation ``mlp``
+agrees with the machine on 97% of recorded decisions and 60% of its own). The arena has the cure
+at hand: the authored behavior can label any state. ``opfor clone DATASET ... --dagger ROUNDS``
+(:func:`dagger_clone`) does, after the first fit on the recording:
+
+1. roll the policy out in the arena, the behavior running as a shadow on the same percepts
+   (its state and timers follow the trajectory), executing the behavior's action with
+   probability ``beta ** round`` and the policy's otherwise (:func:`collect_round`);
+2. label every visited step with the behavior's action and state;
+3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
+   each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
+4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate.
+
+After every fit the policy's closed-loop agreement with the behavior (argmax actions, the
+behavior as shadow) and its retention rates are measured on fixed validation seeds and printed.
+Windows (``mlp-fs``, ``gpt2``) come for free: a round's shards are whole episodes, so the
+windows the refit gathers reach back exactly as far as the policy saw.
+
+Intermediate fits live in ``RUN/dagger/fit-K`` (each resumable like any clone); the last fit is
+the run itself. An interrupted DAgger clone continues with ``--resume``: finished fits and rounds
+are kept, a round whose shards were not all written is collected again.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed
+from opfor.behavior import BUILDERS, Behavior
+from opfor.data import Dataset, load_dataset
+from opfor.data.store import (
+    META,
+    SHARDS,
+    dataset_sha256,
+    read_meta,
+    return_stats,
+    write_json_atomic,
+    write_shard,
+)
+from opfor.errors import Diagnostics, OpforError
+from opfor.typedconfig import field
+from opfor.yamlio import load_yaml_text
+
+WORK = "dagger"
+STATE = "state.json"
+TMP = ".dagger-tmp"
+
+
+@dataclass(frozen=True)
+class DaggerConfig:
+    """The DAgger loop of ``opfor clone --dagger ROUNDS``."""
+
+    rounds: int = field(
+        0, "rounds of roll out, label, aggregate and refit after the first fit; 0: none", min=0
+    )
+    beta: float = field(
+        0.0,
+        "round r executes the behavior's action with probability beta**r (0: the policy's alone)",
+        min=0.0,
+        max=1.0,
+    )
+    episodes: int = field(50, "episodes the policy plays (and the behavior labels) each round", min=1)
+    epochs: int = field(2, "epochs of each refit on the aggregated dataset, from the previous weights", min=1)
+    sample: bool = field(True, "sample the policy's actions in the rounds (false: the most probable)")
+    seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
+    eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
+    eval_seed: int = field(1000, "seed of the closed-loop check's episodes (validation seeds)")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready dict."""
+        return dataclasses.asdict(self)
+
+
+def recorded_behavior(dataset: Dataset) -> Behavior:
+    """The behavior a dataset was recorded with, rebuilt from the text stored in its metadata."""
+    b = dataset.meta["behavior"]
+    diags = Diagnostics()
+    behavior = BUILDERS[b["kind"]](
+        load_yaml_text(b["text"], b["source"]), b["source"], b["text"], VOCABULARY, diags
+    )
+    diags.raise_if_errors()
+    if tuple(behavior.labels) != dataset.label_names:
+        raise OpforError(f"{dataset.path}: the recorded behavior's states do not match the dataset's labels")
+    return behavior
+
+
+@dataclass
+class RoundData:
+    """One round's visited steps, labelled: step columns, per-episode rows, and what it measured."""
+
+    columns: dict[str, np.ndarray]
+    episodes: list[list[Any]]  # [episode, start, stop, return, terminated], rows local to the round
+    agreement: float  # share of steps where the policy's own choice was the behavior's
+    returns: list[float]
+
+
+def collect_round(
+    policy_run,
+    behavior: Behavior,
+    arena: ArenaConfig,
+    episodes: int,
+    seed: int,
+    beta: float,
+    first_episode: int,
+    sample: bool = True,
+) -> RoundData:
+    """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
+
+    Every visited step is labelled with what the behavior, shadowing the trajectory on the same
+    percepts, would do there (``actions``) and the state it is in (``label``); the observation,
+    reward, events and ends are those of the step actually taken.
+    """
+    from opfor.policies import PolicyAgent
+    from opfor.retention.check import shadow_of
+
+    shadow = shadow_of(behavior)
+    agent = PolicyAgent(policy_run, deterministic=not sample, seed=seed)
+    rng = np.random.default_rng([seed, 0xDA66E5])
+    env = KillBoxEnv(config=arena)
+    read = env.percept_reader.read
+    cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "terminated", "truncated")}
+    cols |= {k: [] for k in ("episode", "step", "label", "events", "final_obs")}
+    rows, returns, agree = [], [], 0
+    for k in range(episodes):
+        obs, _ = env.reset(seed=episode_seed(seed, k))
+        shadow.reset()
+        agent.reset()
+        start, total, t = len(cols["actions"]), 0.0, 0
+        while True:
+            percepts = read(obs)
+            label_action = shadow.act(percepts)
+            own = agent.act(obs, percepts)
+            agree += own == label_action
+            executed = label_action if beta > 0 and rng.random() < beta else own
+            next_obs, reward, terminated, truncated, _ = env.step(executed)
+            for name, value in (
+                ("obs", obs),
+                ("actions", label_action),
+                ("rewards", reward),
+                ("terminated", terminated),
+                ("truncated", truncated),
+                ("episode", first_episode + k),
+                ("step", t),
+                ("label", shadow.label_index),
+                ("events", env.last_events),
+            ):
+                cols[name].append(value)
+            total += reward
+            t += 1
+            obs = next_obs
+            if terminated or truncated:
+                break
+        cols["final_obs"].append(obs)
+        rows.append([first_episode + k, start, len(cols["actions"]), total, bool(terminated)])
+        returns.append(total)
+    steps = len(cols["actions"])
+    return RoundData({k: np.asarray(v) for k, v in cols.items()}, rows, agree / max(1, steps), returns)
+
+
+def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_episodes: int) -> dict[str, Any]:
+    """Append a round's steps to the dataset at ``path`` as new shards marked with the round."""
+    meta = read_meta(path)
+    shards_dir = path / SHARDS
+    # write_shard names a shard by its index, as the recorder does; a round's shards are written
+    # aside and renamed into place with their round in the name, so the recorder never takes one
+    # for its own and a killed round leaves nothing half-written among the shards.
+    aside = shards_dir / TMP
+    aside.mkdir(exist_ok=True)
+    r = round_info["round"]
+    entries = []
+    for i in range(0, len(data.episodes), shard_episodes):
+        eps = data.episodes[i : i + shard_episodes]
+        lo, hi = eps[0][1], eps[-1][2]
+        cols = {k: v[lo:hi] for k, v in data.columns.items() if k != "final_obs"}
+        cols["final_obs"] = data.columns["final_obs"][i : i + len(eps)]
+        local = [[e[0], e[1] - lo, e[2] - lo, e[3], e[4]] for e in eps]
+        index = len(meta["shards"]) + len(entries)
+        entry = write_shard(aside, index, eps[0][0], cols, local)
+        name = f"dagger-{r:03d}-{i // shard_episodes:05d}"
+        (aside / entry["name"]).rename(shards_dir / name)
+        entries.append({**entry, "name": name, "dagger_round": r})
+    meta["shards"] = [*meta["shards"], *entries]
+    steps = sum(e["steps"] for e in entries)
+    info = {
+        **round_info,
+        "shards": [e["name"] for e in entries],
+        "steps": steps,
+        "episodes": len(data.episodes),
+    }
+    meta["dagger"] = {"rounds": [*meta.get("dagger", {}).get("rounds", []), info]}
+    counts = meta["counts"]
+    counts["steps"] += steps
+    counts["episodes"] += len(data.episodes)
+    counts["shards"] += len(entries)
+    counts["terminated"] += sum(bool(e[4]) for e in data.episodes)
+    counts["truncated"] += sum(not e[4] for e in data.episodes)
+    counts["mean_episode_length"] = counts["steps"] / counts["episodes"]
+    meta["sha256"] = dataset_sha256(meta)
+    write_json_atomic(path / META, meta)
+    return info
+
+
+def remove_unlisted_rounds(path: Path) -> None:
+    """Delete round shards a killed run wrote but never listed in ``meta.json``."""
+    listed = {s["name"] for s in read_meta(path)["shards"]}
+    for d in (path / SHARDS).iterdir():
+        if (d.name.startswith("dagger-") or d.name == TMP) and d.name not in listed:
+            shutil.rmtree(d)
+
+
+def closed_loop(
+    policy_run, behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int
+) -> dict[str, Any]:
+    """The policy on its own (argmax) beside the behavior: agreement, retention rates, returns."""
+    from opfor.retention import evaluate_retention
+    from opfor.retention.check import load_source
+
+    result = evaluate_retention(load_source(policy_run.path), behavior, arena, episodes, seed)
+    return {
+        "agreement": result.agreement.overall,
+        "rules": {r.name: r.rate for r in result.rules},
+        "passed": {r.name: r.passed for r in result.rules},
+        "returns": result.summary,
+    }
+
+
+def round_line(fit: int, check: dict[str, Any], data: RoundData | None = None) -> str:
+    """One printed line per fit: closed-loop agreement, retention and return."""
+    rules = "  ".join(
+        f"{name} {'n/a' if rate is None else f'{100 * rate:.1f}%'}" for name, rate in check["rules"].items()
+    )
+    line = (
+        f"dagger fit {fit}: closed-loop agreement {100 * check['agreement']:.1f}%  {rules}  "
+        f"return mean {check['returns']['mean']:.2f} min {check['returns']['min']:.1f}"
+    )
+    if data is not None:
+        line += f"  | round {fit + 1}: {len(data.columns['actions']):,} steps labelled"
+    return line
+
+
+def _state(out: Path) -> dict[str, Any]:
+    path = out / WORK / STATE
+    return json.loads(path.read_text()) if path.is_file() else {"fits": [], "rounds": []}
+
+
+def dagger_clone(
+    dataset: str | Path,
+    out: str | Path,
+    policy,
+    config=None,
+    dagger: DaggerConfig | None = None,
+    *,
+    arena: ArenaConfig | None = None,
+    resume: bool = False,
+    progress: bool = True,
+    log=print,
+):
+    """``opfor clone --dagger``: the first fit, then ``dagger.rounds`` rounds (module doc); the run."""
+    from opfor.clone import CloneConfig, clone
+    from opfor.policies import PolicyConfig, load_run
+
+    dagger = dagger or DaggerConfig()
+    config = config or CloneConfig()
+    out = Path(out)
+    if (out / "run.json").exists():
+        raise OpforError(f"{out}: already holds a finished run", hint="choose another --out, or delete it")
+    if out.exists() and not resume and any(out.iterdir()):
+        raise OpforError(f"{out}: is not empty", hint="add --resume to continue it, or choose another --out")
+    ds = load_dataset(dataset)
+    path = ds.path
+    behavior = recorded_behavior(ds)
+    arena = arena or ds.arena
+    policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
+    work = out / WORK
+    work.mkdir(parents=True, exist_ok=True)
+    state = _state(out)
+    if state.get("dataset") and Path(state["dataset"]).resolve() != path.resolve():
+        raise OpforError(
+            f"{out}: the unfinished DAgger clone used the dataset {state['dataset']}, not {path}"
+        )
+    state["dataset"] = str(path)
+    remove_unlisted_rounds(path)
+    started = time.perf_counter()
+    prev = None
+    for fit in range(dagger.rounds + 1):
+        target = out if fit == dagger.rounds else work / f"fit-{fit}"
+        ds = load_dataset(path, verify=False)
+        if (target / "run.json").exists():
+            run = load_run(target)
+        else:
+            cfg = config if fit == 0 else dataclasses.replace(config, epochs=dagger.epochs)
+            run = clone(
+                path,
+                target,
+                policy_cfg,
+                cfg,
+                arena=arena,
+                resume=(target / "checkpoint.pt").exists(),
+                progress=progress,
+                init=prev.policy if prev is not None else None,
+            )
+        if len(state["fits"]) <= fit:
+            check = closed_loop(run, behavior, arena, dagger.eval_episodes, dagger.eval_seed)
+            state["fits"].append({"fit": fit, "run": str(target), "dataset_sha256": ds.sha256, **check})
+            write_json_atomic(work / STATE, state)
+        check = state["fits"][fit]
+        data = None
+        if fit < dagger.rounds and len(state["rounds"]) <= fit:
+            r = len(read_meta(path).get("dagger", {}).get("rounds", [])) + 1
+            beta = dagger.beta ** (fit + 1)
+            data = collect_round(
+                run, behavior, arena, dagger.episodes, dagger.seed + r, beta, ds.num_episodes, dagger.sample
+            )
+            info = add_round(
+                path,
+                data,
+                {
+                    "round": r,
+                    "run": str(out),
+                    "fit": fit,
+                    "policy": policy_cfg.kind,
+                    "beta": beta,
+                    "seed": dagger.seed + r,
+                    "sampled": dagger.sample,
+                    "agreement_in_round": data.agreement,
+                    "returns": return_stats(data.returns),
+                    "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+                },
+                max(1, ds.meta["recording"]["shard_episodes"]),
+            )
+            state["rounds"].append(info)
+            write_json_atomic(work / STATE, state)
+        log(round_line(fit, check, data))
+        prev = run
+    metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), **state}}
+    metrics["dagger"]["seconds"] = time.perf_counter() - started
+    write_json_atomic(out / "metrics.json", metrics)
+    return load_run(out)

@@ -1,0 +1,244 @@
+"""Retention as a constraint of PPO: a cost per per-decision rule, a cost value head, a PID multiplier.
+
+Each per-decision ``--retain`` rule defines a cost: 1 at a decision that breaks it, 0 elsewhere
+(:class:`~opfor.refinement.costs.RuleCosts` reports it in ``info``). Its threshold is the
+constraint: the violation rate, counted over the decisions where the rule triggered, must stay
+at or below ``1 - threshold``. Once per rollout:
+
+1. each rule's costs get advantages from its own value head (GAE with the cost's discount
+   ``constraint.cost_gamma``; with 0 the advantage is the cost minus its expectation, so the
+   cost steers only the decision where the rule triggers, not the decisions that lead into it);
+2. each rule's multiplier takes one step of the PID-Lagrangian update of Stooke, Achiam & Abbeel
+   (ICML 2020, "Responsive Safety in RL by PID Lagrangian Methods") on the rollout's violation rate
+   (:class:`PIDLagrangian`; a plain SGD-like step, never Adam, whose step on a scalar is about its
+   learning rate whatever the error);
+3. PPO's advantages become ``(A_reward - sum_i lambda_i A_cost_i) / (1 + sum_i lambda_i)``
+   (OmniSafe's ``PPOLag`` / ``CPPOPID`` surrogate), and SB3's update runs on them unchanged;
+4. the cost heads are fitted to the rollout's cost returns.
+
+The cost heads read the policy's base features *detached*: they learn beside the policy without
+moving the features its actions are read from, and they are not part of the saved policy.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.nn import functional as F
+
+from opfor.refinement.config import ConstraintConfig
+
+
+class PIDLagrangian:
+    """One rule's multiplier: lambda = max(0, I + kp * P + kd * D), updated once per rollout.
+
+    The error is e = measured violation rate - allowed rate. The integral I <- max(0, I + ki * e)
+    accumulates it, P is its moving average, and D is the positive part of that average's rise
+    over ``d_delay`` updates. With ``kp = kd = 0`` this is the plain Lagrangian step
+    lambda <- max(0, lambda + ki * e).
+    """
+
+    def __init__(self, config: ConstraintConfig):
+        self.kp, self.ki, self.kd, self.alpha = config.kp, config.ki, config.kd, config.ema
+        self.integral = config.lambda_init
+        self.p = 0.0  # moving average of the error
+        self.history: deque[float] = deque([0.0], maxlen=config.d_delay)
+        self.value = config.lambda_init
+
+    def update(self, error: float) -> float:
+        """One step on this rollout's error; returns the new multiplier."""
+        self.integral = max(0.0, self.integral + self.ki * error)
+        self.p = self.alpha * self.p + (1.0 - self.alpha) * error
+        rise = max(0.0, self.p - self.history[0])
+        self.history.append(self.p)
+        self.value = max(0.0, self.integral + self.kp * self.p + self.kd * rise)
+        return self.value
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps."""
+        return {"integral": self.integral, "p": self.p, "history": list(self.history), "value": self.value}
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        self.integral, self.p, self.value = float(state["integral"]), float(state["p"]), float(state["value"])
+        self.history.clear()
+        self.history.extend(float(x) for x in state["history"])
+
+
+class CostHeads(nn.Module):
+    """One value head per rule, shaped like the policy's value head, on the base's features."""
+
+    def __init__(self, features: int, hidden: int, layers: int, rules: int):
+        super().__init__()
+
+        def head() -> nn.Sequential:
+            modules: list[nn.Module] = []
+            width = features
+            for _ in range(layers):
+                modules += [nn.Linear(width, hidden), nn.ReLU()]
+                width = hidden
+            last = nn.Linear(width, 1)
+            # A new head predicts no cost: the first advantages are the costs themselves.
+            nn.init.zeros_(last.weight)
+            nn.init.zeros_(last.bias)
+            return nn.Sequential(*modules, last)
+
+        self.heads = nn.ModuleList(head() for _ in range(rules))
+
+    def forward(self, features: torch.Tensor) -> torch.Tensor:
+        """Cost values ``(B, rules)``."""
+        return torch.cat([h(features) for h in self.heads], dim=-1)
+
+
+class RetentionConstraint:
+    """The constraint of one refinement: costs of the current rollout, multipliers, cost heads."""
+
+    def __init__(self, rules: list, policy, config: ConstraintConfig, n_steps: int, n_envs: int, ppo):
+        self.names = [r.name for r in rules]
+        self.allowed = np.array([1.0 - r.threshold for r in rules])
+        self.config = config
+        self.gamma, self.lam = config.cost_gamma, config.cost_gae_lambda
+        self.batch_size, self.epochs = ppo.batch_size, ppo.n_epochs
+        self.pids = [PIDLagrangian(config) for _ in rules]
+        pc = policy.policy_config
+        self.heads = CostHeads(
+            policy.features_extractor.features_dim, pc.head_hidden, pc.head_layers, len(rules)
+        )
+        self.optimizer = torch.optim.Adam(self.heads.parameters(), lr=config.learning_rate, eps=1e-5)
+        shape = (n_steps, n_envs, len(rules))
+        self.costs = np.zeros(shape, np.float32)
+        self.triggers = np.zeros(shape, np.float32)
+        self.bootstrap = np.zeros(shape, np.float32)  # gamma * V_cost(terminal obs) at truncations
+        self.last: dict[str, np.ndarray] = {}  # the last rollout's statistics per rule
+        self._since = np.zeros((3, len(rules)))  # triggers, violations, decisions since the last report
+        self.fits = 0
+
+    @property
+    def lambdas(self) -> np.ndarray:
+        """Each rule's multiplier now."""
+        return np.array([p.value for p in self.pids])
+
+    @torch.no_grad()
+    def _features(self, policy, obs: np.ndarray) -> torch.Tensor:
+        out = []
+        for i in range(0, len(obs), 1024):
+            out.append(policy.extract_features(torch.as_tensor(obs[i : i + 1024], dtype=torch.float32)))
+        return torch.cat(out)
+
+    def on_step(self, pos: int, infos: list[dict[str, Any]], dones: np.ndarray, policy) -> None:
+        """Record the costs of the step just taken (stored at rollout-buffer position ``pos``)."""
+        for i, info in enumerate(infos):
+            self.costs[pos, i] = info["retention_cost"]
+            self.triggers[pos, i] = info["retention_trigger"]
+            self.bootstrap[pos, i] = 0.0
+            if self.gamma > 0 and dones[i] and info.get("TimeLimit.truncated", False):
+                # As SB3 does for the reward: a cut-off episode is worth what its last state promises.
+                terminal = info["terminal_observation"][None]
+                with torch.no_grad():
+                    v = self.heads(self._features(policy, terminal))[0].numpy()
+                self.bootstrap[pos, i] = self.gamma * v
+
+    def end_rollout(self, model) -> dict[str, np.ndarray]:
+        """Cost advantages, one multiplier step per rule, the combined advantage, the heads' fit."""
+        buf = model.rollout_buffer
+        n_steps, n_envs = buf.buffer_size, buf.n_envs
+        obs = buf.observations.reshape(n_steps * n_envs, *buf.obs_shape)
+        features = self._features(model.policy, obs)
+        with torch.no_grad():
+            values = self.heads(features).numpy().reshape(n_steps, n_envs, -1)
+            last_values = self.heads(self._features(model.policy, model._last_obs)).numpy()
+        costs = self.costs + self.bootstrap
+        adv = np.zeros_like(costs)
+        last_gae = np.zeros_like(costs[0])
+        dones = model._last_episode_starts.astype(np.float32)[:, None]
+        for t in reversed(range(n_steps)):
+            if t == n_steps - 1:
+                not_done, next_v = 1.0 - dones, last_values
+            else:
+                not_done, next_v = 1.0 - buf.episode_starts[t + 1][:, None], values[t + 1]
+            delta = costs[t] + self.gamma * next_v * not_done - values[t]
+            last_gae = delta + self.gamma * self.lam * not_done * last_gae
+            adv[t] = last_gae
+        returns = adv + values
+
+        triggers = self.triggers.sum(axis=(0, 1))
+        violations = (self.costs * self.triggers).sum(axis=(0, 1))
+        rate = np.where(triggers > 0, violations / np.maximum(triggers, 1), 0.0)
+        lambdas = np.array(
+            [pid.update(float(e)) for pid, e in zip(self.pids, rate - self.allowed, strict=True)]
+        )
+        mixed = (buf.advantages - (adv * lambdas).sum(-1)) / (1.0 + lambdas.sum())
+        buf.advantages[:] = mixed.astype(buf.advantages.dtype)
+
+        head_loss = self._fit(features, torch.from_numpy(returns.reshape(n_steps * n_envs, -1)))
+        self._since += np.stack([triggers, violations, np.full_like(triggers, n_steps * n_envs)])
+        self.last = {
+            "lambda": lambdas,
+            "violation_rate": rate,
+            "cost": violations / (n_steps * n_envs),
+            "triggers": triggers,
+            "head_loss": np.full_like(triggers, head_loss),
+        }
+        return self.last
+
+    def _fit(self, features: torch.Tensor, returns: torch.Tensor) -> float:
+        losses = []
+        self.fits += 1
+        rng = torch.Generator().manual_seed(self.fits)
+        for _ in range(self.epochs):
+            order = torch.randperm(len(features), generator=rng)
+            for i in range(0, len(order), self.batch_size):
+                idx = order[i : i + self.batch_size]
+                loss = F.mse_loss(self.heads(features[idx]), returns[idx])
+                self.optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                self.optimizer.step()
+                losses.append(loss.item())
+        return float(np.mean(losses))
+
+    def report(self) -> dict[str, dict[str, float]]:
+        """Per rule, since the last report: multiplier now, violation rate and cost per decision."""
+        triggers, violations, decisions = self._since
+        out = {
+            name: {
+                "lambda": float(self.pids[i].value),
+                "violation_rate": float(violations[i] / triggers[i]) if triggers[i] else None,
+                "cost": float(violations[i] / decisions[i]) if decisions[i] else None,
+                "triggers": int(triggers[i]),
+            }
+            for i, name in enumerate(self.names)
+        }
+        self._since[:] = 0.0
+        return out
+
+    def log(self, logger) -> None:
+        """The last rollout's figures to SB3's logger (TensorBoard ``constraint/*``)."""
+        for i, name in enumerate(self.names):
+            for key, values in self.last.items():
+                if key != "head_loss":
+                    logger.record(f"constraint/{key}/{name}", float(values[i]))
+        if self.last:
+            logger.record("constraint/head_loss", float(self.last["head_loss"][0]))
+
+    def state_dict(self) -> dict[str, Any]:
+        """What a checkpoint keeps: multipliers, heads, their optimizer, the unreported counts."""
+        return {
+            "pids": [p.state_dict() for p in self.pids],
+            "heads": self.heads.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "since": torch.from_numpy(self._since.copy()),
+            "fits": self.fits,
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        """Restore :meth:`state_dict`."""
+        for pid, s in zip(self.pids, state["pids"], strict=True):
+            pid.load_state_dict(s)
+        self.heads.load_state_dict(state["heads"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self._since = state["since"].numpy().astype(float)
+        self.fits = int(state["fits"])

@@ -1,0 +1,147 @@
+"""Per-decision retention rules checked as an episode runs: the signal of the penalty, constraint, shield.
+
+``opfor retention`` checks rules over a whole recorded :class:`~opfor.retention.trace.Trace`.
+Training and shielding need the verdict *at* a decision: did the decision just taken break a
+rule (the penalty's charge, the constraint's cost), and would this candidate action break one
+(the shield)? :class:`DecisionChecker` keeps the last few decisions of the running episode and
+checks the rules exactly as ``opfor retention`` does (:meth:`Rule.triggers_and_violations`), on a
+trace of those decisions, with the authored behavior's action and state beside each.
+
+A rule can be checked at a decision only when everything it reads is known then:
+:func:`decision_time_problem` says why one cannot (it looks ahead, or reads a decision's place in
+its whole episode; for the shield, also the decision's own outcome).
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+
+from opfor.behavior import Behavior
+from opfor.behavior.expr import Binary, Call, Name, Node, Unary, parse_expr
+from opfor.evaluate import EpisodeResult
+from opfor.retention.trace import EVENTS, Trace
+
+_NO_EPISODE = [EpisodeResult(0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0)]
+
+# Columns that describe a decision's place in its whole episode, which the last few decisions
+# kept here do not know.
+EPISODE_POSITION = ("step", "last")
+# Columns that are the decision's own outcome: known after it is taken, not before.
+OUTCOME = (*EVENTS, "reward")
+
+
+def names_used(node: Node) -> set[str]:
+    """Every name an expression reads."""
+    if isinstance(node, Name):
+        return {node.name}
+    if isinstance(node, Unary):
+        return names_used(node.operand)
+    if isinstance(node, Binary):
+        return names_used(node.left) | names_used(node.right)
+    if isinstance(node, Call):
+        return set().union(*(names_used(arg) for arg in node.args))
+    return set()
+
+
+def _outcome_now(node: Node, shift: int = 0) -> set[str]:
+    """Outcome names read at the current decision itself (not under a ``prev``)."""
+    if isinstance(node, Name):
+        return {node.name} & set(OUTCOME) if shift == 0 else set()
+    if isinstance(node, Unary):
+        return _outcome_now(node.operand, shift)
+    if isinstance(node, Binary):
+        return _outcome_now(node.left, shift) | _outcome_now(node.right, shift)
+    if isinstance(node, Call):
+        if node.name == "prev":
+            return _outcome_now(node.args[0], shift + 1)
+        # becomes/changed/recently read the current decision too.
+        return set().union(*(_outcome_now(arg, shift) for arg in node.args))
+    return set()
+
+
+def decision_time_problem(rule, before_acting: bool = False) -> str | None:
+    """Why ``rule`` cannot be checked at the decision it is about (None: it can).
+
+    ``before_acting``: the verdict is needed before the action is taken (the shield), so the
+    rule may not read the decision's own outcome either.
+    """
+    if rule.kind != "step":
+        return f"rule '{rule.name}' is per episode, known only when the episode ends"
+    if rule.horizon()[1] > 0:
+        return (
+            f"rule '{rule.name}' looks ahead ({rule.text}), so a decision that breaks it is known only later"
+        )
+    trees = [parse_expr(t) for t in (rule.when, rule.expect)]
+    used = set().union(*(names_used(t) for t in trees))
+    if position := sorted(used & set(EPISODE_POSITION)):
+        return (
+            f"rule '{rule.name}' reads {', '.join(position)}, a decision's place in its whole episode, "
+            "which is not tracked while it runs"
+        )
+    if before_acting and (outcome := sorted(set().union(*(_outcome_now(t) for t in trees)))):
+        return (
+            f"rule '{rule.name}' reads {', '.join(outcome)}, the outcome of the decision itself, "
+            "which is known only after the action is taken"
+        )
+    return None
+
+
+class DecisionChecker:
+    """The last decisions of one running episode, and the per-decision rules checked on them.
+
+    Call :meth:`reset` at each episode start and :meth:`record` after each decision; :meth:`check`
+    gives each rule's verdict on the latest decision, :meth:`would_break` a candidate's.
+    """
+
+    def __init__(self, rules: list, behavior: Behavior):
+        self.rules = rules
+        # A decision's verdict needs the decisions its rules read before it, and one more.
+        self.memory = 2 + max((r.horizon()[0] for r in rules), default=0)
+        self.rows: deque[tuple[int, int, int, list[float], int, float]] = deque(maxlen=self.memory)
+        vocab = behavior.vocabulary
+        self.names = (tuple(vocab.percepts), tuple(vocab.actions), tuple(behavior.labels))
+
+    def reset(self) -> None:
+        """A new episode: nothing before it."""
+        self.rows.clear()
+
+    def record(
+        self, action: int, shadow: int, label: int, percepts: list[float], events: int, reward: float
+    ) -> None:
+        """The decision just taken: its action, the behavior's action and state, percepts and outcome."""
+        self.rows.append((action, shadow, label, percepts, events, reward))
+
+    def check(self) -> tuple[np.ndarray, np.ndarray]:
+        """Per rule, whether it triggered at the latest decision and whether that decision broke it."""
+        return self._verdicts(list(self.rows))
+
+    def would_break(self, action: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
+        """Per rule, whether taking ``action`` now would break it (outcome unknown: no events)."""
+        _, bad = self._verdicts([*self.rows, (action, shadow, label, percepts, 0, 0.0)][-self.memory :])
+        return bad
+
+    def _verdicts(self, rows: list) -> tuple[np.ndarray, np.ndarray]:
+        # The kept decisions as one episode: its first row is the episode's first decision only
+        # when the episode is that short, which is also the only time it matters (prev() fills).
+        percept_names, action_names, label_names = self.names
+        trace = Trace(
+            actions=np.array([r[0] for r in rows], np.int64),
+            shadow=np.array([r[1] for r in rows], np.int64),
+            labels=np.array([r[2] for r in rows], np.int64),
+            percepts=np.array([r[3] for r in rows], float),
+            events=np.array([r[4] for r in rows], np.int64),
+            rewards=np.array([r[5] for r in rows], float),
+            starts=np.array([0, len(rows)], np.int64),
+            episodes=_NO_EPISODE,
+            percept_names=percept_names,
+            action_names=action_names,
+            label_names=label_names,
+        )
+        triggered = np.zeros(len(self.rules), bool)
+        broken = np.zeros(len(self.rules), bool)
+        for i, rule in enumerate(self.rules):
+            trig, bad = rule.triggers_and_violations(trace)
+            triggered[i], broken[i] = bool(trig[-1]), bool(bad[-1])
+        return triggered, broken

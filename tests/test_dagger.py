@@ -1,0 +1,134 @@
+"""DAgger: a round labels exactly the steps the policy visited with the behavior's actions, as new
+dataset shards marked with their round, and a round raises the clone's closed-loop agreement.
+
+The arena is small and sparse (30 m, 12 enemies, 200-decision episodes) so the agent walks, turns
+away and backs off: the one-observation ``mlp`` clone leaves the recorded states quickly there.
+"""
+
+from __future__ import annotations
+
+import shutil
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from opfor.arena import ArenaConfig
+from opfor.cli import main
+from opfor.data import dataset_info, load_dataset
+from opfor.policies import load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
+BASE = ArenaConfig()
+ARENA = replace(
+    BASE,
+    name="sparse",
+    size=30.0,
+    soldiers=replace(BASE.soldiers, count=12, enemy_fraction=1.0),
+    episode_steps=200,
+)
+
+
+@pytest.fixture(scope="module")
+def sparse(tmp_path_factory):
+    """A 20k-step recording and a small mlp clone of it."""
+    from opfor.clone import CloneConfig, clone
+    from opfor.data import record_dataset
+    from opfor.policies import PolicyConfig
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("dagger")
+    ds = record_dataset(FSM, root / "ds", arena=ARENA, steps=20_000, seed=0, progress=False)
+    small = PolicyConfig(kind="mlp", hidden=64, layers=2, head_hidden=64)
+    run = clone(ds, root / "clone", small, CloneConfig(epochs=3, batch_size=256), progress=False)
+    return SimpleNamespace(root=root, dataset=Path(ds), clone=run.path, policy=small)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(sparse, tmp_path):
+    from opfor.arena import PerceptReader
+    from opfor.dagger import add_round, collect_round, recorded_behavior
+    from opfor.evaluate import rollout
+    from opfor.policies import PolicyAgent
+    from opfor.retention.check import shadow_of
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    behavior = recorded_behavior(before)
+    run = load_run(sparse.clone)
+    data = collect_round(run, behavior, ARENA, 3, 77, 0.0, before.num_episodes, sample=False)
+
+    # The same policy on the same seeds, driven by the evaluation loop: the very same steps.
+    visited, executed = [], []
+    rollout(
+        PolicyAgent(run, deterministic=True),
+        ARENA,
+        3,
+        77,
+        on_step=lambda env, obs, action, reward: (visited.append(obs.copy()), executed.append(action)),
+    )
+    np.testing.assert_array_equal(data.columns["obs"], np.array(visited))
+    # Each step's label is the behavior's action there, its state following the trajectory.
+    shadow, reader = shadow_of(behavior), PerceptReader(ARENA)
+    labels, states = [], []
+    for start, stop in ((e[1], e[2]) for e in data.episodes):
+        shadow.reset()
+        for obs in data.columns["obs"][start:stop]:
+            labels.append(shadow.act(reader.read(obs)))
+            states.append(shadow.label_index)
+    np.testing.assert_array_equal(data.columns["actions"], labels)
+    np.testing.assert_array_equal(data.columns["label"], states)
+    assert data.agreement == pytest.approx(np.mean(np.array(executed) == np.array(labels)))
+    assert data.agreement < 1.0  # the clone does leave the behavior's choices
+
+    add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {"mean": 0}}, 2)
+    after = load_dataset(path)  # checksums verified
+    assert after.sha256 != before.sha256
+    assert after.num_steps == before.num_steps + len(visited)
+    new = np.arange(before.num_episodes, after.num_episodes)
+    assert len(new) == 3 and set(new) <= set(after.train_episodes.tolist())
+    np.testing.assert_array_equal(after.test_episodes, before.test_episodes)
+    rows = after.episode_rows(new)
+    np.testing.assert_array_equal(after.take("obs", rows), data.columns["obs"])
+    np.testing.assert_array_equal(after.take("actions", rows), labels)
+    names = [s["name"] for s in after.meta["shards"][len(before.shards) :]]
+    assert names == ["dagger-001-00000", "dagger-001-00001"]  # 3 episodes, 2 per shard
+    (info,) = dataset_info(after)["dagger_rounds"]
+    assert info["round"] == 1 and info["steps"] == len(visited) and info["episodes"] == 3
+
+
+def test_a_round_raises_closed_loop_agreement(sparse, tmp_path, capsys):
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    out = tmp_path / "run"
+    args = ["clone", str(path), "--policy", "mlp", "--hidden", "64", "--head-hidden", "64", "--epochs", "3"]
+    args += ["--out", str(out), "--no-progress", "--dagger", "1", "--dagger-episodes", "10"]
+    args += ["--dagger-eval-episodes", "5"]
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "dagger fit 0: closed-loop agreement" in printed and "dagger fit 1:" in printed
+    fits = load_run(out).metrics["dagger"]["fits"]
+    assert fits[1]["agreement"] > fits[0]["agreement"] + 0.1, fits
+    assert main(["dataset", "info", str(path)]) == 0
+    assert "DAgger round 1: " in capsys.readouterr().out
+    # The run is finished; a resumed command refuses to overwrite it, and extending the recording
+    # (which would drop the rounds) is refused.
+    assert main([*args, "--resume"]) == 1
+    assert "already holds a finished run" in capsys.readouterr().err
+    assert main(["record", str(FSM), "--out", str(path), "--steps", "30000", "--resume"]) == 1
+    assert "holds DAgger rounds" in capsys.readouterr().err
+
+
+def test_dagger_options_are_checked(sparse, tmp_path, capsys):
+    args = ["clone", str(sparse.dataset), "--out", str(tmp_path / "o"), "--dagger", "1"]
+    assert main([*args, "--dagger-beta", "1.5"]) == 1
+    assert "--dagger-beta must be at most 1.0, got 1.5" in capsys.readouterr().err
+    assert main([*args, "--dagger-episodes", "0"]) == 1
+    assert "--dagger-episodes must be at least 1, got 0" in capsys.readouterr().err

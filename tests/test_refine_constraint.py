@@ -1,0 +1,281 @@
+"""Retention as a constraint of PPO: the PID-Lagrangian multiplier, cost advantages, logging, learning.
+
+The learning check uses a behavior whose habit costs reward and cannot be avoided: it reloads
+before every turn towards an enemy (a reload with a full magazine costs 2), in a small arena
+full of enemies where turning is the job. Plain PPO trades the reloads away; constrained PPO
+keeps them.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import torch
+
+from opfor.arena import ArenaConfig
+from opfor.cli import main
+from opfor.policies import load_run
+from opfor.refinement import RefineConfig, refine, with_overrides
+from opfor.refinement.config import ConstraintConfig
+from opfor.refinement.constraint import PIDLagrangian, RetentionConstraint
+
+ROOT = Path(__file__).resolve().parents[1]
+FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
+
+
+# -- the multiplier ---------------------------------------------------------------------------------
+
+
+def test_plain_lagrangian_step_rises_while_violated_and_falls_back_to_zero():
+    """kp = kd = 0: lambda <- max(0, lambda + ki * (rate - allowed)), one step per rollout."""
+    pid = PIDLagrangian(ConstraintConfig(ki=2.0))
+    allowed = 0.05
+    rates = [0.30, 0.30, 0.15, 0.05] + [0.0] * 15
+    lambdas = [pid.update(r - allowed) for r in rates]
+    expected, lam = [], 0.0
+    for r in rates:
+        lam = max(0.0, lam + 2.0 * (r - allowed))
+        expected.append(lam)
+    assert lambdas == pytest.approx(expected)
+    assert lambdas[0] < lambdas[1] < lambdas[2]  # rises while the rule is broken beyond its allowance
+    assert lambdas[3] == pytest.approx(lambdas[2])  # at the allowance it holds
+    assert lambdas[4] < lambdas[3]  # within it, it falls ...
+    assert lambdas[-1] == 0.0 and min(lambdas) == 0.0  # ... back to 0, and never below
+
+
+def test_pid_terms_respond_faster_and_still_return_to_zero():
+    """The proportional and derivative terms add to the integral while the error rises."""
+    plain = PIDLagrangian(ConstraintConfig(ki=1.0))
+    pid = PIDLagrangian(ConstraintConfig(ki=1.0, kp=5.0, kd=5.0, ema=0.5, d_delay=2))
+    errors = [0.2, 0.2, 0.2] + [-0.05] * 40
+    a = [plain.update(e) for e in errors]
+    b = [pid.update(e) for e in errors]
+    assert all(y > x for x, y in zip(a[:3], b[:3], strict=True))
+    # The integrals are the same; the P term's average of the error decays, D is 0 once it falls.
+    assert pid.integral == pytest.approx(plain.integral)
+    assert b[-1] == 0.0 and a[-1] == 0.0
+
+
+def test_multiplier_state_round_trips():
+    pid = PIDLagrangian(ConstraintConfig(ki=1.0, kp=2.0, kd=1.0, d_delay=3))
+    for e in (0.1, 0.3, -0.1):
+        pid.update(e)
+    again = PIDLagrangian(ConstraintConfig(ki=1.0, kp=2.0, kd=1.0, d_delay=3))
+    again.load_state_dict(pid.state_dict())
+    assert again.update(0.2) == pid.update(0.2)
+
+
+# -- the combined advantage -------------------------------------------------------------------------
+
+
+def _fake_model(n_steps: int, n_envs: int, advantages: np.ndarray):
+    from gymnasium import spaces
+
+    from opfor.policies import PolicyConfig, build_policy
+
+    obs_space = spaces.Box(0.0, 1.0, (5,), np.float32)
+    policy = build_policy(
+        PolicyConfig(kind="mlp", hidden=8, layers=1, head_hidden=8), obs_space, spaces.Discrete(3)
+    )
+    buf = SimpleNamespace(
+        buffer_size=n_steps,
+        n_envs=n_envs,
+        obs_shape=(1, 5),
+        observations=np.random.default_rng(0).random((n_steps, n_envs, 1, 5), dtype=np.float32),
+        episode_starts=np.zeros((n_steps, n_envs), np.float32),
+        advantages=advantages.copy(),
+    )
+    return SimpleNamespace(
+        policy=policy,
+        rollout_buffer=buf,
+        _last_obs=np.zeros((n_envs, 1, 5), np.float32),
+        _last_episode_starts=np.zeros(n_envs, bool),
+    )
+
+
+def test_cost_advantage_and_combined_advantage():
+    """cost_gamma 0: A_cost = cost - V_cost; PPO's advantage (A_r - lambda A_cost) / (1 + lambda)."""
+    rule = SimpleNamespace(name="r", threshold=0.9)
+    n_steps, n_envs = 8, 2
+    a_reward = np.linspace(-1, 1, n_steps * n_envs, dtype=np.float32).reshape(n_steps, n_envs)
+    model = _fake_model(n_steps, n_envs, a_reward)
+    ppo = SimpleNamespace(batch_size=4, n_epochs=1)
+    c = RetentionConstraint(
+        [rule], model.policy, ConstraintConfig(ki=1.0, lambda_init=0.5), n_steps, n_envs, ppo
+    )
+    for t in range(n_steps):
+        broken = t in (2, 5)
+        infos = [{"retention_cost": np.array([float(broken)]), "retention_trigger": np.array([1.0])}, {}]
+        infos[1] = {"retention_cost": np.array([0.0]), "retention_trigger": np.array([float(t % 2)])}
+        c.on_step(t, infos, np.zeros(n_envs, bool), model.policy)
+    obs = model.rollout_buffer.observations.reshape(-1, 1, 5)
+    with torch.no_grad():
+        v = c.heads(model.policy.extract_features(torch.from_numpy(obs))).numpy().reshape(n_steps, n_envs)
+    stats = c.end_rollout(model)
+    triggers = n_steps + n_steps // 2
+    rate = 2 / triggers
+    assert stats["triggers"][0] == triggers and stats["violation_rate"][0] == pytest.approx(rate)
+    lam = max(0.0, 0.5 + 1.0 * (rate - 0.1))
+    assert stats["lambda"][0] == pytest.approx(lam)
+    a_cost = c.costs[..., 0] - v
+    expected = (a_reward - lam * a_cost) / (1 + lam)
+    np.testing.assert_allclose(model.rollout_buffer.advantages, expected, rtol=1e-5, atol=1e-6)
+
+
+# -- a constrained refinement ---------------------------------------------------------------------------
+
+BASE = ArenaConfig()
+ARENA = replace(
+    BASE,
+    name="tiny-enemies",
+    size=30.0,
+    soldiers=replace(BASE.soldiers, count=24, enemy_fraction=1.0),
+    episode_steps=200,
+)
+TURN_RULE = """\
+  reload-before-turn:
+    description: Whenever it starts turning towards an enemy, it has just reloaded.
+    when: becomes(action == turn_left) or becomes(action == turn_right)
+    expect: prev(action) == reload
+    threshold: 0.9
+
+"""
+
+
+def _reload_before_turn_behavior(path: Path) -> Path:
+    text = FSM.read_text()
+    for state in ("turn_left", "turn_right"):
+        text = text.replace(f"    action: {state}\n", f"    action: {state}\n    on_enter: reload\n", 1)
+    text = text.replace("retention:\n", "retention:\n" + TURN_RULE, 1)
+    path.write_text(text)
+    return path
+
+
+@pytest.fixture(scope="module")
+def habit(tmp_path_factory):
+    """A recording of a behavior that reloads before every turn, and a clone that keeps the habit."""
+    from opfor.clone import CloneConfig, clone
+    from opfor.data import load_dataset, record_dataset
+    from opfor.policies import PolicyConfig
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("constraint")
+    behavior = _reload_before_turn_behavior(root / "turn_reload.yaml")
+    ds = load_dataset(
+        record_dataset(behavior, root / "ds", arena=ARENA, steps=40_000, seed=0, progress=False)
+    )
+    small = PolicyConfig(kind="mlp-fs", frames=4, hidden=64, layers=2, head_hidden=64)
+    run = clone(ds, root / "clone", small, CloneConfig(epochs=6, batch_size=256), progress=False)
+    return SimpleNamespace(root=root, behavior=behavior, clone=run.path)
+
+
+QUICK = {
+    "envs": 4,
+    "ppo.n_steps": 256,
+    "critic_warmup.steps": 1024,
+    "eval.every": 2048,
+    "eval.episodes": 5,
+    "eval.final_episodes": 5,
+    "eval.deterministic": False,
+}
+
+
+def quick(**overrides) -> RefineConfig:
+    """The quick settings with some replaced (keys as in RefineConfig, dots as double underscores)."""
+    return with_overrides(RefineConfig(), QUICK | {k.replace("__", "."): v for k, v in overrides.items()})
+
+
+def test_constraint_is_logged_in_evaluations_tensorboard_and_metrics(habit, tmp_path, capsys):
+    out = tmp_path / "r"
+    args = [
+        "refine",
+        str(habit.clone),
+        "--out",
+        str(out),
+        "--steps",
+        "2048",
+        "--envs",
+        "4",
+        "--n-steps",
+        "256",
+    ]
+    args += [
+        "--critic-warmup-steps",
+        "0",
+        "--eval-every",
+        "1024",
+        "--eval-episodes",
+        "2",
+        "--final-episodes",
+        "2",
+    ]
+    args += ["--retain", "reload-before-turn>=0.99", "--retain", "no-friendly-fire>=0.5", "--no-progress"]
+    assert main(args) in (0, 3)
+    err = capsys.readouterr().err
+    assert "no-friendly-fire: gated, not constrained: rule 'no-friendly-fire' is per episode" in err
+    assert "λ reload-before-turn" in err
+    with open(out / "evaluations.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert {"lambda:reload-before-turn", "violation:reload-before-turn", "cost:reload-before-turn"} <= set(
+        rows[0]
+    )
+    assert rows[0]["lambda:reload-before-turn"] == "0.0000" and rows[0]["violation:reload-before-turn"] == ""
+    assert float(rows[-1]["violation:reload-before-turn"]) >= 0.0
+    m = load_run(out).metrics["constraint"]
+    assert m["rules"] == ["reload-before-turn"] and "no-friendly-fire" in m["gated_only"]
+    assert m["settings"]["cost_gamma"] == 0.0
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (tb,) = (out / "tb").iterdir()
+    tags = EventAccumulator(str(tb)).Reload().Tags()["scalars"]
+    assert {"constraint/lambda/reload-before-turn", "constraint/violation_rate/reload-before-turn"} <= set(
+        tags
+    )
+
+
+def test_gate_only_builds_no_constraint(habit, tmp_path):
+    cfg = quick(steps=1024, retain__rules=["reload-before-turn>=0.9"], retain__constrain=False)
+    run = refine(habit.clone, tmp_path / "g", cfg, progress=False, lines=False)
+    assert (
+        run.metrics["constraint"]["rules"] == []
+        and "lambda:" not in (tmp_path / "g/evaluations.csv").read_text()
+    )
+
+
+@pytest.mark.slow
+def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
+    """Fast PPO settings make the drift quick; the multiplier holds the rule against it."""
+    fast = {
+        "steps": 12288,
+        "ppo__learning_rate": 1e-3,
+        "ppo__target_kl": 0.0,
+        "ppo__clip_range": 0.2,
+        "eval__every": 12288,
+        "eval__final_episodes": 2,
+        "retain__rules": ["reload-before-turn>=0.95"],
+    }
+    plain = refine(
+        habit.clone, tmp_path / "p", quick(**fast, retain__constrain=False), progress=False, lines=False
+    )
+    kept = refine(
+        habit.clone,
+        tmp_path / "c",
+        quick(**fast, constraint__ki=10.0, constraint__lambda_init=2.0),
+        progress=False,
+        lines=False,
+    )
+
+    def last_rate(run):
+        return run.metrics["evaluations"][-1]["rules"]["reload-before-turn"]["rate"]
+
+    start = plain.metrics["evaluations"][0]["rules"]["reload-before-turn"]["rate"]
+    assert start >= 0.97  # the clone keeps the habit
+    assert last_rate(plain) < 0.85, last_rate(plain)  # plain PPO trades it away
+    assert last_rate(kept) >= 0.92, last_rate(kept)
+    lam = kept.metrics["evaluations"][-1]["constraint"]["reload-before-turn"]["lambda"]
+    assert lam > 2.0  # the multiplier rose to hold it

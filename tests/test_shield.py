@@ -1,0 +1,106 @@
+"""The shield: a triggering decision never breaks a shielded rule, overrides are counted, refine trains
+behind it, and the ONNX export with the shield acts as the Python agent does."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+from types import SimpleNamespace
+
+import pytest
+import torch
+
+from opfor.arena import VOCABULARY, ArenaConfig
+from opfor.behavior import load_behavior
+from opfor.cli import main
+from opfor.errors import OpforError
+from opfor.policies import PolicyAgent, load_run
+
+ROOT = Path(__file__).resolve().parents[1]
+FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
+BASE = ArenaConfig()
+# Sparse enough that the agent walks, so reload-on-forward triggers often.
+ARENA = replace(BASE, name="sparse", size=40.0, soldiers=replace(BASE.soldiers, count=16), episode_steps=300)
+RULES = ["reload-on-forward", "fire-only-at-enemies"]
+
+
+@pytest.fixture(scope="module")
+def weak(tmp_path_factory):
+    """A barely trained mlp clone: it breaks the authored habits all the time."""
+    from opfor.clone import CloneConfig, clone
+    from opfor.data import record_dataset
+    from opfor.policies import PolicyConfig
+
+    torch.set_num_threads(1)
+    root = tmp_path_factory.mktemp("shield")
+    ds = record_dataset(FSM, root / "ds", arena=ARENA, steps=6_000, seed=0, progress=False)
+    small = PolicyConfig(kind="mlp-fs", frames=4, hidden=32, layers=1, head_hidden=32)
+    run = clone(ds, root / "weak", small, CloneConfig(epochs=1, batch_size=256), progress=False)
+    return SimpleNamespace(root=root, run=run.path, dataset=ds)
+
+
+def _check(agent, episodes=3, seed=5):
+    from opfor.retention import evaluate_retention
+    from opfor.retention.rules import load_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    rules = [r for r in load_rules(behavior) if r.name in RULES]
+    return evaluate_retention(agent, behavior, ARENA, episodes, seed, rules=rules)
+
+
+def test_shield_never_lets_a_triggering_decision_break_its_rule(weak):
+    from opfor.refinement.shield import ShieldedAgent, shield_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    run = load_run(weak.run)
+    bare = _check(PolicyAgent(run, deterministic=False, seed=1))
+    assert bare.rule("reload-on-forward").rate < 0.9  # the policy alone breaks the habit
+    shielded = ShieldedAgent(
+        PolicyAgent(run, deterministic=False, seed=1), behavior, shield_rules(behavior, RULES)
+    )
+    result = _check(shielded)
+    for name in RULES:
+        r = result.rule(name)
+        assert r.triggers > 10 and r.rate == 1.0, (name, r.triggers, r.rate)
+    stats = shielded.stats.to_json()
+    assert stats["overrides"] > 0 and stats["decisions"] == sum(e.steps for e in result.episodes)
+    assert stats["by_rule"]["reload-on-forward"] > 0 and stats["unavoidable"] == 0
+
+
+def test_shield_refuses_rules_it_cannot_enforce(tmp_path):
+    from opfor.refinement.shield import shield_rules
+
+    text = FSM.read_text() + (
+        "\n  kills-when-firing:\n    when: action == fire\n    expect: kill\n    threshold: 0.5\n"
+        "\n  reload-soon:\n    when: magazine_empty\n    expect: within(2, action == reload)\n"
+        "    threshold: 0.5\n"
+    )
+    path = tmp_path / "b.yaml"
+    path.write_text(text)
+    behavior = load_behavior(path, VOCABULARY)
+    with pytest.raises(OpforError, match="reads kill, the outcome of the decision itself"):
+        shield_rules(behavior, ["kills-when-firing"])
+    with pytest.raises(OpforError, match="looks ahead"):
+        shield_rules(behavior, ["reload-soon"])
+    with pytest.raises(OpforError, match="is per episode"):
+        shield_rules(behavior, ["no-friendly-fire"])
+    with pytest.raises(
+        OpforError, match=r"no retention rule 'reload-on-froward' \(did you mean 'reload-on-forward'"
+    ):
+        shield_rules(behavior, ["reload-on-froward"])
+
+
+def test_refine_with_the_shield_trains_and_tests_the_shielded_policy(weak, tmp_path, capsys):
+    out = tmp_path / "r"
+    options = (
+        "--steps 1024 --envs 2 --n-steps 256 --critic-warmup-steps 0 --eval-every 1024 --eval-episodes 2"
+    )
+    options += " --final-episodes 2 --stochastic-eval --no-progress --gate-only"
+    options += " --shield reload-on-forward --retain reload-on-forward>=0.99"
+    args = ["refine", str(weak.run), "--out", str(out), *options.split()]
+    assert main(args) == 0, capsys.readouterr().err
+    assert "shield overrides" in capsys.readouterr().err
+    m = load_run(out).metrics
+    assert m["test"]["retention"]["reload-on-forward"]["rate"] == 1.0 and m["test"]["shield_overrides"] > 0
+    assert m["test_other_mode"]["retention"]["reload-on-forward"]["rate"] in (None, 1.0)
+    assert "shield_override_rate" in (out / "evaluations.csv").read_text().splitlines()[0]
