@@ -9,9 +9,16 @@ import sys
 from rich.console import Console
 from rich.table import Table
 
-from opfor.cli_authoring import add_arena_option, load_checked_behavior
+from opfor.cli_authoring import (
+    add_arena_option,
+    check_at_least,
+    check_out_dir,
+    check_seed,
+    load_checked_behavior,
+)
 from opfor.cli_inspect import add_rerun_options, check_rerun_options, log_recording
 from opfor.data import dataset_info, export_minari, load_dataset, record_dataset, split_dataset
+from opfor.errors import OpforError
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -66,6 +73,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 def cmd_record(args: argparse.Namespace) -> int:
     """Record a dataset and print what was written."""
     check_rerun_options(args)
+    check_seed(args.seed)
+    check_out_dir(args.out)
+    for option, value in (("--steps", args.steps), ("--episode-steps", args.episode_steps)):
+        check_at_least(value, option, 1)
+    check_at_least(args.workers, "--workers", 1)
+    check_at_least(args.shard_episodes, "--shard-episodes", 1)
+    if not 0 <= args.test_fraction < 1:
+        raise OpforError(f"--test-fraction must be at least 0 and below 1, got {args.test_fraction}")
     load_checked_behavior(args.behavior)  # prints the behavior's warnings before the bar starts
     out = record_dataset(
         args.behavior,
@@ -111,6 +126,9 @@ def cmd_info(args: argparse.Namespace) -> int:
         print_json(info)
         return 0
     console = Console(width=None if sys.stdout.isatty() else 120)
+    if info.get("kind") == "demonstrations":
+        _print_demonstrations(info, console)
+        return 0
     b, r, s = info["behavior"], info["returns"], info["split"]
     console.print(f"[bold]{info['path']}[/bold]  sha256 {info['sha256'][:16]}")
     console.print(
@@ -189,8 +207,53 @@ def cmd_info(args: argparse.Namespace) -> int:
     return 0
 
 
+_BARS = " ▁▂▃▄▅▆▇█"
+
+
+def _sparkline(counts: list[int]) -> str:
+    top = max(counts) or 1
+    return "".join(_BARS[max(1, round(8 * c / top))] if c else "·" for c in counts)
+
+
+def _print_demonstrations(info: dict, console: Console) -> None:
+    """The demonstrations part of ``opfor dataset info``: demonstrator, returns, action histograms."""
+    d, r, task = info["demonstrator"], info["returns"], info["task"]
+    console.print(f"[bold]{info['path']}[/bold]  sha256 {info['sha256'][:16]}")
+    recipe = ", ".join(f"{k} {v}" for k, v in (d.get("recipe") or {}).items())
+    console.print(
+        f"demonstrations of {task['name']} ({task['env_id']}{', sparse reward' if task['sparse'] else ''}) "
+        f"by {d['name']}{f' ({recipe})' if recipe else ''}, seed {info['seed']}"
+    )
+    console.print(
+        f"{info['steps']:,} steps, {info['episodes']:,} episodes ({info['terminated']} terminated, "
+        f"{info['truncated']} truncated), {info['shards']} shards, {info['bytes'] / 2**20:.1f} MiB"
+    )
+    ci = f" ± {r['ci95']:.2f} (95% interval of the mean)" if r["ci95"] is not None else ""
+    console.print(
+        f"return: mean {r['mean']:.2f}{ci}  median {r['median']:.2f}  min {r['min']:.2f}  "
+        f"max {r['max']:.2f}  std {r['std']:.2f}"
+    )
+    t = Table(title="actions (histograms: 10 bins over the action space)")
+    for col in ("action", "range", "mean", "std", "min", "max", "histogram"):
+        t.add_column(col, justify="left" if col in ("action", "histogram") else "right")
+    for a in info["actions"]:
+        t.add_row(
+            a["name"],
+            f"[{a['low']:g}, {a['high']:g}]",
+            f"{a['mean']:.3f}",
+            f"{a['std']:.3f}",
+            f"{a['min']:.3f}",
+            f"{a['max']:.3f}",
+            _sparkline(a["histogram"]["counts"]),
+        )
+    console.print(t)
+
+
 def cmd_split(args: argparse.Namespace) -> int:
     """Store a new whole-episode split and print its sizes."""
+    check_seed(args.seed)
+    if not 0 <= args.test_fraction < 1:
+        raise OpforError(f"--test-fraction must be at least 0 and below 1, got {args.test_fraction}")
     split = split_dataset(args.dir, args.test_fraction, args.seed)
     ds = load_dataset(args.dir, verify=False)
     print(

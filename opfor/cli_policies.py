@@ -15,12 +15,16 @@ from pathlib import Path
 from opfor.cli_authoring import (
     add_arena_option,
     arena_from_args,
+    check_at_least,
     check_episodes,
+    check_out_dir,
+    check_seed,
     load_checked_behavior,
     print_results,
 )
-from opfor.errors import OpforError
+from opfor.errors import Diagnostic, Location, OpforError
 from opfor.evaluate import Agent, BehaviorAgent, EpisodeResult, rollout
+from opfor.typedconfig import out_of_bounds
 
 # PolicyConfig fields that are not size options of the command line (named otherwise there).
 _POLICY_SPECIAL = ("kind", "frames")
@@ -42,6 +46,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     add_arena_option(p)
     _add_dagger_options(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default 1, the fast choice when other jobs share the cores; 0: every core)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--json", action="store_true", help="print metrics.json's summary as JSON at the end")
     p.set_defaults(func=cmd_clone)
@@ -135,9 +145,16 @@ def cmd_clone(args: argparse.Namespace) -> int:
     from opfor.clone import CloneConfig, clone
     from opfor.policies import PolicyConfig
 
+    check_out_dir(args.out)
+    check_at_least(args.frames, "--frames", 0)
     policy = _fields(args, PolicyConfig, kind=args.policy, frames=args.frames)
     config = _fields(args, CloneConfig)
+    check_seed(config.seed)
+    for name, problem in out_of_bounds(config) + out_of_bounds(policy):
+        raise OpforError(f"--{name.replace('_', '-')} {problem}")
     arena = arena_from_args(args) if args.arena else None
+    if args.threads is not None and args.threads < 0:
+        raise OpforError(f"--threads must be at least 0, got {args.threads}")
     dagger = _dagger_config(args)
     if dagger.rounds:
         from opfor.dagger import dagger_clone
@@ -151,6 +168,7 @@ def cmd_clone(args: argparse.Namespace) -> int:
             arena=arena,
             resume=args.resume,
             progress=not args.no_progress,
+            threads=args.threads,
         )
     else:
         run = clone(
@@ -161,6 +179,7 @@ def cmd_clone(args: argparse.Namespace) -> int:
             arena=arena,
             resume=args.resume,
             progress=not args.no_progress,
+            threads=args.threads,
         )
     m = run.metrics
     if args.json:
@@ -191,7 +210,9 @@ def eval_source(
     agent: Agent
     if path.is_dir():
         from opfor.policies import PolicyAgent, arena_differences, check_spaces, load_run
+        from opfor.threads import use_torch_threads
 
+        use_torch_threads()  # one decision at a time: more threads only wait for each other
         run = load_run(path)
         arena = run.arena
         if arena_path:
@@ -221,6 +242,7 @@ def eval_source(
 
 def cmd_eval(args: argparse.Namespace) -> int:
     """Score a run or a behavior and print the per-episode table and the Table-2 summary."""
+    check_seed(args.seed)
     results, title = eval_source(args.source, args.episodes, args.seed, args.arena, not args.stochastic)
     print_results(results, title, as_json=args.json)
     return 0
@@ -230,9 +252,16 @@ def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
     from opfor.policies import load_run
+    from opfor.threads import use_torch_threads
 
-    if args.check_steps < 0:
-        raise OpforError(f"--check-steps must be at least 0, got {args.check_steps}")
+    check_at_least(args.check_steps, "--check-steps", 0)
+    if Path(args.onnx).suffix != ".onnx":
+        raise OpforError(
+            Diagnostic(Location(args.onnx), "--onnx writes an ONNX model: give a file name ending in .onnx")
+        )
+    if Path(args.onnx).is_dir():
+        raise OpforError(Diagnostic(Location(args.onnx), "--onnx names a directory; give a .onnx file"))
+    use_torch_threads()
     run = load_run(args.run)
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape

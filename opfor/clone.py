@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 import torch
+from gymnasium import spaces
 from numba import njit
 from torch.nn import functional as F
 
@@ -56,6 +57,7 @@ from opfor.policies import (
     save_run,
     window_rows,
 )
+from opfor.threads import use_torch_threads
 from opfor.typedconfig import field
 
 CHECKPOINT = "checkpoint.pt"
@@ -280,6 +282,11 @@ def accuracy_report(
 
 def check_dataset(dataset: Dataset, arena: ArenaConfig | None = None) -> None:
     """Refuse a dataset whose spaces do not fit its arena, or that was recorded in another arena."""
+    if not isinstance(dataset.action_space, spaces.Discrete):
+        raise OpforError(
+            f"{dataset.path}: holds demonstrations with continuous actions, not a recording of a behavior",
+            hint="clone a dataset of `opfor record`; `opfor col train --demos DIR` trains on demonstrations",
+        )
     obs = dataset.observation_space
     if len(obs.shape) != 1:
         raise OpforError(f"{dataset.path}: observations of shape {obs.shape} are not flat vectors")
@@ -316,11 +323,14 @@ def clone(
     progress: bool = True,
     on_epoch: EpochHook | None = None,
     init: OpforPolicy | None = None,
+    threads: int | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
 
     ``init`` starts from that policy's weights instead of fresh ones (a DAgger refit).
+    ``threads``: torch's CPU threads (default one, see :mod:`opfor.threads`; 0: every core).
     """
+    use_torch_threads(threads)
     if isinstance(dataset, str | Path):
         dataset = load_dataset(dataset)
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()

@@ -264,6 +264,7 @@ def dagger_clone(
     arena: ArenaConfig | None = None,
     resume: bool = False,
     progress: bool = True,
+    threads: int | None = None,
     log=print,
 ):
     """``opfor clone --dagger``: the first fit, then ``dagger.rounds`` rounds (module doc); the run."""
@@ -309,6 +310,7 @@ def dagger_clone(
                 resume=(target / "checkpoint.pt").exists(),
                 progress=progress,
                 init=prev.policy if prev is not None else None,
+                threads=threads,
             )
         if len(state["fits"]) <= fit:
             check = closed_loop(run, behavior, arena, dagger.eval_episodes, dagger.eval_seed)
