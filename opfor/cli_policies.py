@@ -78,6 +78,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=300,
         help="decisions of a rollout on which onnxruntime must choose torch's actions (0: skip; default 300)",
     )
+    p.add_argument(
+        "--shield",
+        action="append",
+        metavar="RULE",
+        help="put a shield of this per-decision rule, and the behavior, into the graph (repeatable)",
+    )
+    p.add_argument(
+        "--behavior",
+        metavar="FILE",
+        help="the shield's behavior (default: the one the run's data was recorded with)",
+    )
     p.set_defaults(func=cmd_export)
 
 
@@ -248,6 +259,35 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_shielded(run, args: argparse.Namespace) -> int:
+    from opfor.export import check_shielded_export, export_onnx
+    from opfor.refinement.shield import run_behavior, shield_rules
+
+    behavior = run_behavior(run, args.behavior)
+    rules = shield_rules(behavior, args.shield)
+    path = export_onnx(run, args.onnx, shield=(behavior, rules))
+    frames, obs_dim = run.policy.observation_space.shape
+    print(
+        f"{path}: inputs 'window' float32 (batch, {frames}, {obs_dim}) and the shield's carried state "
+        f"('behavior_state', 'time_in_state', 'pending', 'history'); outputs 'action' (shielded), "
+        f"'policy_action', 'overridden', 'probs', 'value' and the next carried state; shield of "
+        f"{', '.join(r.name for r in rules)} with behavior '{behavior.name}'"
+    )
+    if args.check_steps:
+        c = check_shielded_export(run, path, behavior, rules, args.check_steps)
+        print(
+            f"onnxruntime chose the Python ShieldedAgent's action at {c['agree']} of {c['total']} decisions "
+            f"of a rollout; the shield overrode the policy at {c['overrides']} of them "
+            f"({c['onnx_overrides']} in the graph)"
+        )
+        if c["agree"] != c["total"] or c["overrides"] != c["onnx_overrides"]:
+            raise OpforError(
+                f"{path}: the exported shield disagrees with the Python one at "
+                f"{c['total'] - c['agree']} of {c['total']} decisions"
+            )
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
@@ -263,6 +303,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise OpforError(Diagnostic(Location(args.onnx), "--onnx names a directory; give a .onnx file"))
     use_torch_threads()
     run = load_run(args.run)
+    if args.shield:
+        return _export_shielded(run, args)
+    if args.behavior:
+        raise OpforError("--behavior is the shield's behavior; it needs --shield RULE")
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape
     print(f"{path}: input 'window' float32 (batch, {frames}, {obs_dim}); outputs 'action', 'probs', 'value'")

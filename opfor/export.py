@@ -50,34 +50,15 @@ class ActingPolicy(nn.Module):
         return probs.argmax(dim=-1), probs, value
 
 
-def export_onnx(run: Run | str | Path, path: str | Path) -> Path:
-    """Write the run's acting policy to ``path`` as ONNX (see the module docstring for its interface)."""
-    import onnx
+def export_onnx(run: Run | str | Path, path: str | Path, shield=None) -> Path:
+    """Write the run's acting policy to ``path`` as ONNX (see the module docstring for its interface).
 
+    ``shield`` (a :class:`~opfor.refinement.shield_graph.ShieldedActingPolicy`'s behavior and
+    rules, as ``(behavior, rules)``) puts the shield into the graph: docs/refinement.md, "Shield".
+    """
     if not isinstance(run, Run):
         run = load_run(run)
-    path = Path(path)
-    if path.is_dir():
-        raise OpforError(f"{path}: is a directory; give the .onnx file to write")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    module = ActingPolicy(run.policy).eval()
     frames, obs_dim = run.policy.observation_space.shape
-    example = torch.zeros(2, frames, obs_dim)
-    tmp = path.with_name(path.name + ".tmp")
-    # The dynamo exporter: the TorchScript one has no ONNX form of the ops transformers' causal mask uses.
-    with torch.no_grad(), _quiet_exporter():
-        program = torch.onnx.export(
-            module,
-            (example,),
-            input_names=["window"],
-            output_names=["action", "probs", "value"],
-            dynamic_shapes=({0: torch.export.Dim("batch")},),
-            opset_version=OPSET,
-            dynamo=True,
-            verbose=False,
-        )
-    program.save(str(tmp))
-    model = onnx.load(str(tmp))
     meta = {
         "opfor.frames": str(frames),
         "opfor.obs_dim": str(obs_dim),
@@ -85,6 +66,76 @@ def export_onnx(run: Run | str | Path, path: str | Path) -> Path:
         "opfor.window": WINDOW_DOC,
         "opfor.policy": json.dumps(run.policy_config.to_dict()),
     }
+    batch = torch.export.Dim("batch")
+    if shield is None:
+        module = ActingPolicy(run.policy).eval()
+        inputs = {"window": torch.zeros(2, frames, obs_dim)}
+        outputs = ["action", "probs", "value"]
+    else:
+        from opfor.refinement.shield_graph import ShieldedActingPolicy
+
+        behavior, rules = shield
+        module = ShieldedActingPolicy(run.policy, behavior, rules, run.arena).eval()
+        inputs = {"window": torch.zeros(2, frames, obs_dim), **module.initial_state(2)}
+        outputs = [*SHIELD_OUTPUTS]
+        meta |= shield_metadata(module, behavior, rules)
+    return _write(module, inputs, outputs, batch, meta, Path(path))
+
+
+# Outputs of a shielded export; the next_* ones are fed back as the inputs of the same name.
+SHIELD_OUTPUTS = (
+    "action",
+    "probs",
+    "value",
+    "policy_action",
+    "overridden",
+    "next_behavior_state",
+    "next_time_in_state",
+    "next_pending",
+    "next_history",
+)
+
+
+def shield_metadata(module, behavior, rules) -> dict[str, str]:
+    """What an engine needs to carry the shield's state: initial values and the history's columns."""
+    initial = {k: v[0].tolist() for k, v in module.initial_state(1).items()}
+    return {
+        "opfor.shield.rules": json.dumps([r.name for r in rules]),
+        "opfor.shield.behavior": json.dumps({"name": behavior.name, "sha256": behavior.sha256}),
+        "opfor.shield.states": json.dumps(list(behavior.labels)),
+        "opfor.shield.initial": json.dumps(initial),
+        "opfor.shield.history": json.dumps(
+            ["in_episode", "action", "behavior_action", "behavior_state", *behavior.vocabulary.percepts]
+        ),
+        "opfor.shield.carry": "feed next_behavior_state, next_time_in_state, next_pending and next_history "
+        "back as behavior_state, time_in_state, pending and history; at an episode's start use "
+        "opfor.shield.initial",
+    }
+
+
+def _write(
+    module: nn.Module, inputs: dict, outputs: list[str], batch, meta: dict[str, str], path: Path
+) -> Path:
+    import onnx
+
+    if path.is_dir():
+        raise OpforError(f"{path}: is a directory; give the .onnx file to write")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    # The dynamo exporter: the TorchScript one has no ONNX form of the ops transformers' causal mask uses.
+    with torch.no_grad(), _quiet_exporter():
+        program = torch.onnx.export(
+            module,
+            tuple(inputs.values()),
+            input_names=list(inputs),
+            output_names=outputs,
+            dynamic_shapes=tuple({0: batch} for _ in inputs),
+            opset_version=OPSET,
+            dynamo=True,
+            verbose=False,
+        )
+    program.save(str(tmp))
+    model = onnx.load(str(tmp))
     for key, value in meta.items():
         entry = model.metadata_props.add()
         entry.key, entry.value = key, value
@@ -137,3 +188,61 @@ def check_export(run: Run, path: str | Path, steps: int, seed: int = 0) -> tuple
                 window, _ = env.reset(seed=episode_seed(seed, k))
     got = onnx_actions(path, np.stack(windows))
     return int((got == np.array(actions)).sum()), len(actions)
+
+
+def check_shielded_export(run: Run, path: str | Path, behavior, rules, steps: int, seed: int = 0) -> dict:
+    """A ``steps``-long rollout of the Python :class:`ShieldedAgent` (argmax) beside the exported graph.
+
+    The graph is fed its own carried state each decision; returns how many decisions agreed and
+    both sides' override counts.
+    """
+    import onnxruntime as ort
+
+    from opfor.arena import KillBoxEnv, episode_seed
+    from opfor.policies import PolicyAgent
+    from opfor.refinement.shield_graph import ShieldedActingPolicy
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    initial = {
+        k: v.numpy()
+        for k, v in ShieldedActingPolicy(run.policy, behavior, rules, run.arena).initial_state(1).items()
+    }
+    from opfor.refinement.shield import ShieldedAgent
+
+    agent = ShieldedAgent(PolicyAgent(run, deterministic=True), behavior, rules)
+    env = KillBoxEnv(config=run.arena)
+    read = env.percept_reader.read
+    agree = total = onnx_overrides = 0
+    k = 0
+    while total < steps:
+        obs, _ = env.reset(seed=episode_seed(seed, k))
+        agent.reset()
+        carried = dict(initial)
+        window = np.zeros((1, *run.policy.observation_space.shape), np.float32)
+        first = True
+        while total < steps:
+            window[0, :-1] = 0.0 if first else window[0, 1:]
+            window[0, -1] = obs
+            first = False
+            out = dict(
+                zip(
+                    SHIELD_OUTPUTS,
+                    session.run(list(SHIELD_OUTPUTS), {"window": window, **carried}),
+                    strict=True,
+                )
+            )
+            carried = {name: out[f"next_{name}"] for name in initial}
+            action = agent.act(obs, read(obs))
+            agree += int(out["action"][0]) == action
+            onnx_overrides += int(out["overridden"][0])
+            total += 1
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        k += 1
+    return {
+        "agree": agree,
+        "total": total,
+        "overrides": agent.stats.overrides,
+        "onnx_overrides": onnx_overrides,
+    }

@@ -104,3 +104,69 @@ def test_refine_with_the_shield_trains_and_tests_the_shielded_policy(weak, tmp_p
     assert m["test"]["retention"]["reload-on-forward"]["rate"] == 1.0 and m["test"]["shield_overrides"] > 0
     assert m["test_other_mode"]["retention"]["reload-on-forward"]["rate"] in (None, 1.0)
     assert "shield_override_rate" in (out / "evaluations.csv").read_text().splitlines()[0]
+
+
+def test_the_shields_graph_computes_what_the_python_shield_does(weak):
+    """Percepts, the state machine's step and every candidate's verdict, decision by decision,
+    on a trajectory of sampled actions (so the rules trigger and break often)."""
+    import numpy as np
+
+    from opfor.arena import ACTIONS, KillBoxEnv, PerceptReader, episode_seed
+    from opfor.refinement.online import DecisionChecker
+    from opfor.refinement.shield import shield_rules
+    from opfor.refinement.shield_graph import ShieldedActingPolicy
+    from opfor.retention.check import shadow_of
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    rules = shield_rules(behavior, RULES)
+    graph = ShieldedActingPolicy(load_run(weak.run).policy, behavior, rules, ARENA)
+    shadow, checker, reader = shadow_of(behavior), DecisionChecker(rules, behavior), PerceptReader(ARENA)
+    env, rng = KillBoxEnv(config=ARENA), np.random.default_rng(0)
+    broken_seen = 0
+    for k in range(2):
+        obs, _ = env.reset(seed=episode_seed(9, k))
+        shadow.reset()
+        checker.reset()
+        carried = graph.initial_state(1)
+        for _ in range(150):
+            percepts = reader.read(obs)
+            t = torch.from_numpy(obs)[None]
+            np.testing.assert_allclose(graph.percepts(t)[0].numpy(), percepts, rtol=0, atol=1e-12)
+            want = shadow.act(percepts)
+            got, state, time, pending = graph.machine(
+                graph.percepts(t), carried["behavior_state"], carried["time_in_state"], carried["pending"]
+            )
+            assert (int(got[0]), int(state[0])) == (want, shadow.label_index)
+            breaks = graph.rules(carried["history"], graph.percepts(t), got, state)[0].numpy()
+            expected = [
+                checker.would_break(a, want, shadow.label_index, percepts).any() for a in range(len(ACTIONS))
+            ]
+            np.testing.assert_array_equal(breaks, expected)
+            broken_seen += int(breaks.any())
+            action = int(rng.integers(len(ACTIONS)))
+            checker.record(action, want, shadow.label_index, percepts, 0, 0.0)
+            row = torch.tensor([[1.0, action, want, shadow.label_index, *percepts]], dtype=torch.float64)
+            carried = {
+                "behavior_state": state,
+                "time_in_state": time,
+                "pending": pending,
+                "history": torch.cat([carried["history"][:, 1:], row[:, None]], dim=1),
+            }
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+    assert broken_seen > 20
+
+
+def test_export_with_the_shield_acts_as_the_python_agent(weak, tmp_path, capsys):
+    path = tmp_path / "shielded.onnx"
+    args = ["export", str(weak.run), "--onnx", str(path), "--shield", "reload-on-forward"]
+    assert main([*args, "--check-steps", "200"]) == 0
+    out = capsys.readouterr().out
+    assert "onnxruntime chose the Python ShieldedAgent's action at 200 of 200 decisions" in out
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    assert '"reload-on-forward"' in meta["opfor.shield.rules"] and "history" in meta["opfor.shield.initial"]
+    assert main(["export", str(weak.run), "--onnx", str(tmp_path / "x.onnx"), "--behavior", str(FSM)]) == 1
+    assert "--behavior is the shield's behavior; it needs --shield RULE" in capsys.readouterr().err

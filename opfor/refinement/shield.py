@@ -33,6 +33,30 @@ from opfor.refinement.online import DecisionChecker, decision_time_problem
 from opfor.retention.check import shadow_of
 
 
+def run_behavior(run, path: str | None = None) -> Behavior:
+    """The behavior to shield a run with: ``path``, else the one its data was recorded with (its text)."""
+    from opfor.arena import VOCABULARY
+    from opfor.behavior import BUILDERS, load_behavior
+    from opfor.errors import Diagnostics
+    from opfor.yamlio import load_yaml_text
+
+    if path:
+        return load_behavior(path, VOCABULARY)
+    recorded = (run.info.get("dataset") or {}).get("behavior") or {}
+    if not recorded.get("text"):
+        raise OpforError(
+            f"{run.path}: names no recorded behavior to shield with",
+            hint="give the behavior file with --behavior FILE",
+        )
+    diags = Diagnostics()
+    source = recorded.get("source", "recorded behavior")
+    behavior = BUILDERS[recorded["kind"]](
+        load_yaml_text(recorded["text"], source), source, recorded["text"], VOCABULARY, diags
+    )
+    diags.raise_if_errors()
+    return behavior
+
+
 def shield_rules(behavior: Behavior, names: list[str]) -> list:
     """The behavior's per-decision rules named in ``names``; OpforError for one that cannot shield."""
     from opfor.retention import load_rules
