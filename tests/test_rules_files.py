@@ -142,7 +142,10 @@ def test_retention_rules_option_checks_a_rules_file_beside_the_behaviors_own(tmp
     rules = tmp_path / "habits.yaml"
     rules.write_text(RULES.replace("reload-on-forward", "reload-first"))
     out = tmp_path / "report"
-    args = ["retention", ROOT / "behaviors" / "killbox_bt.yaml", "--behavior", FSM, "--episodes", "2"]
+    arena = tmp_path / "small.yaml"
+    arena.write_text("kind: arena\nsize: 40\nsoldiers: {count: 12}\nepisode_steps: 100\n")
+    args = ["retention", ROOT / "behaviors" / "killbox_bt.yaml", "--behavior", FSM, "--episodes", "1"]
+    args += ["--arena", arena]
     code, _, _ = run([*args, "--rules", rules, "--out", out], capsys)
     assert code == 0
     report = json.loads((out / "retention.json").read_text())
@@ -186,3 +189,26 @@ def test_the_references_range_column_is_the_configs():
             rf"\| `{re.escape(key)}` \| \w+ \| `[^`]*` \| {re.escape(shown(lo))} – {re.escape(shown(hi))} \|",
             text,
         ), key
+
+
+def test_refine_rules_option_lets_retain_name_a_rules_files_rules(tmp_path):
+    from opfor.cli import build_parser
+    from opfor.refinement.cli import config_from_args
+    from opfor.refinement.plan import _requirements
+
+    rules = tmp_path / "habits.yaml"
+    rules.write_text(RULES.replace("reload-on-forward", "reload-first"))
+    argv = [
+        "refine",
+        "RUN",
+        "--out",
+        str(tmp_path / "out"),
+        "--rules",
+        str(rules),
+        "--retain",
+        "engage-fires>=0.9",
+    ]
+    cfg = config_from_args(build_parser("refine").parse_args(argv))
+    assert cfg.retain.rules_files == [str(rules)]
+    wanted = _requirements(load_behavior(FSM, VOCABULARY), cfg)
+    assert [(r.name, r.threshold) for r in wanted] == [("engage-fires", 0.9)]
