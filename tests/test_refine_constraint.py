@@ -33,7 +33,7 @@ FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 
 def test_plain_lagrangian_step_rises_while_violated_and_falls_back_to_zero():
     """kp = kd = 0: lambda <- max(0, lambda + ki * (rate - allowed)), one step per rollout."""
-    pid = PIDLagrangian(ConstraintConfig(ki=2.0))
+    pid = PIDLagrangian(ConstraintConfig(ki=2.0, lambda_max=0.0))
     allowed = 0.05
     rates = [0.30, 0.30, 0.15, 0.05] + [0.0] * 15
     lambdas = [pid.update(r - allowed) for r in rates]
@@ -50,8 +50,8 @@ def test_plain_lagrangian_step_rises_while_violated_and_falls_back_to_zero():
 
 def test_pid_terms_respond_faster_and_still_return_to_zero():
     """The proportional and derivative terms add to the integral while the error rises."""
-    plain = PIDLagrangian(ConstraintConfig(ki=1.0))
-    pid = PIDLagrangian(ConstraintConfig(ki=1.0, kp=5.0, kd=5.0, ema=0.5, d_delay=2))
+    plain = PIDLagrangian(ConstraintConfig(ki=1.0, lambda_max=0.0))
+    pid = PIDLagrangian(ConstraintConfig(ki=1.0, kp=5.0, kd=5.0, ema=0.5, d_delay=2, lambda_max=0.0))
     errors = [0.2, 0.2, 0.2] + [-0.05] * 40
     a = [plain.update(e) for e in errors]
     b = [pid.update(e) for e in errors]
@@ -59,6 +59,13 @@ def test_pid_terms_respond_faster_and_still_return_to_zero():
     # The integrals are the same; the P term's average of the error decays, D is 0 once it falls.
     assert pid.integral == pytest.approx(plain.integral)
     assert b[-1] == 0.0 and a[-1] == 0.0
+
+
+def test_multiplier_is_capped_and_leaves_the_cap_as_soon_as_the_rule_holds():
+    pid = PIDLagrangian(ConstraintConfig(ki=10.0, lambda_max=5.0))
+    lambdas = [pid.update(e) for e in [0.5] * 10 + [-0.01]]
+    assert max(lambdas) == 5.0 and lambdas[-2] == 5.0
+    assert lambdas[-1] == pytest.approx(4.9)  # no wound-up integral to work off first
 
 
 def test_multiplier_state_round_trips():

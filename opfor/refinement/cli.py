@@ -65,6 +65,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--shield", "shield"),
     ("--cost-gamma", "constraint.cost_gamma"),
     ("--lambda-init", "constraint.lambda_init"),
+    ("--lambda-max", "constraint.lambda_max"),
     ("--lagrange-ki", "constraint.ki"),
     ("--lagrange-kp", "constraint.kp"),
     ("--lagrange-kd", "constraint.kd"),

@@ -127,16 +127,22 @@ class ConstraintConfig:
 
     Once per rollout each rule's error e = violation rate - (1 - threshold) updates its multiplier
     lambda = max(0, I + kp * P + kd * D): I <- max(0, I + ki * e), P the moving average of e, D the
-    positive part of that average's rise over ``d_delay`` rollouts. kp = kd = 0 is the plain
-    Lagrangian step lambda <- max(0, lambda + ki * e).
+    positive part of that average's rise over ``d_delay`` rollouts, clipped to ``lambda_max``.
+    kp = kd = 0 is the plain Lagrangian step lambda <- max(0, lambda + ki * e).
     """
 
-    ki: float = field(1.0, "integral gain: the plain Lagrangian step size per rollout", min=0.0)
+    ki: float = field(10.0, "integral gain: the plain Lagrangian step size per rollout", min=0.0)
     kp: float = field(0.0, "proportional gain, on the moving average of the error", min=0.0)
     kd: float = field(0.0, "derivative gain, on the rise of the error's moving average", min=0.0)
     d_delay: int = field(10, "rollouts over which the derivative term measures the rise", min=1)
     ema: float = field(0.9, "weight of the past in the error's moving averages (P and D)", min=0.0, max=0.999)
     lambda_init: float = field(0.0, "each multiplier's value before the first rollout", min=0.0)
+    lambda_max: float = field(
+        5.0,
+        "cap on each multiplier (0: none): above a violation's worth in reward, below where the cost "
+        "alone decides what PPO learns",
+        min=0.0,
+    )
     cost_gamma: float = field(
         0.0,
         "discount of the rules' costs (0: a cost steers only the decision that breaks the rule)",

@@ -38,12 +38,13 @@ class PIDLagrangian:
 
     The error is e = measured violation rate - allowed rate. The integral I <- max(0, I + ki * e)
     accumulates it, P is its moving average, and D is the positive part of that average's rise
-    over ``d_delay`` updates. With ``kp = kd = 0`` this is the plain Lagrangian step
-    lambda <- max(0, lambda + ki * e).
+    over ``d_delay`` updates; both I and lambda are clipped to ``lambda_max`` (anti-windup). With
+    ``kp = kd = 0`` this is the plain Lagrangian step lambda <- max(0, lambda + ki * e).
     """
 
     def __init__(self, config: ConstraintConfig):
         self.kp, self.ki, self.kd, self.alpha = config.kp, config.ki, config.kd, config.ema
+        self.cap = config.lambda_max or float("inf")
         self.integral = config.lambda_init
         self.p = 0.0  # moving average of the error
         self.history: deque[float] = deque([0.0], maxlen=config.d_delay)
@@ -51,11 +52,12 @@ class PIDLagrangian:
 
     def update(self, error: float) -> float:
         """One step on this rollout's error; returns the new multiplier."""
-        self.integral = max(0.0, self.integral + self.ki * error)
+        # The integral is clipped too, so that a multiplier at its cap falls as soon as the rule holds.
+        self.integral = min(self.cap, max(0.0, self.integral + self.ki * error))
         self.p = self.alpha * self.p + (1.0 - self.alpha) * error
         rise = max(0.0, self.p - self.history[0])
         self.history.append(self.p)
-        self.value = max(0.0, self.integral + self.kp * self.p + self.kd * rise)
+        self.value = min(self.cap, max(0.0, self.integral + self.kp * self.p + self.kd * rise))
         return self.value
 
     def state_dict(self) -> dict[str, Any]:
