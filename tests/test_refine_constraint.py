@@ -272,7 +272,7 @@ def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
     kept = refine(
         habit.clone,
         tmp_path / "c",
-        quick(**fast, constraint__ki=10.0, constraint__lambda_init=2.0),
+        quick(**fast, constraint__ki=10.0, constraint__lambda_init=2.0, constraint__lambda_max=20.0),
         progress=False,
         lines=False,
     )

@@ -18,17 +18,19 @@ def headline(report: Path) -> str:
     """The table as markdown (what the README shows)."""
     data = json.loads((report / "retention.json").read_text())
     names = [r["name"] for r in data["sources"][0]["rules"]]
-    role = {"reference": "machine", "against": "clone", "checked": "refined"}
     lines = [
         f"{data['episodes']} episodes of seed {data['seed']} (policies marked sampled sample their actions):",
         "",
         "| | mean return | lowest episode | " + " | ".join(names) + " |",
         "|---|---|---|" + "---|" * len(names),
     ]
-    for s in data["sources"]:
+    reference, checked, *against = data["sources"]
+    # `opfor retention REFINED --against CLONE` lists the refined policy first: the table reads
+    # in the pipeline's order, machine, then the --against sources, then the checked one.
+    for s in [reference, *against, checked]:
         rates = {r["name"]: r["rate"] for r in s["rules"]}
         cells = ["n/a" if rates.get(n) is None else f"{100 * rates[n]:.1f}%" for n in names]
-        who = f"{role.get(s['role'], s['role'])} ({s['name']})"
+        who = f"machine ({data['behavior']['name']})" if s is reference else s["name"]
         lines.append(
             f"| {who} | {s['returns']['mean']:.2f} | {s['returns']['min']:.0f} | " + " | ".join(cells) + " |"
         )
