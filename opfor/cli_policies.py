@@ -118,13 +118,9 @@ def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
     for f in dataclasses.fields(DaggerConfig):
         flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
         doc = f"{f.metadata['doc']} (default {f.default})"
-        if f.name == "sample":
-            group.add_argument(
-                "--dagger-argmax",
-                dest="dagger_sample",
-                action="store_false",
-                help="the rounds play the policy's most probable action (default: they sample it)",
-            )
+        if f.name == "actions":
+            modes = ("argmax", "sampled", "both")
+            group.add_argument(flag, dest="dagger_actions", default=f.default, choices=modes, help=doc)
         else:
             group.add_argument(
                 flag, dest=f"dagger_{f.name}", type=hints[f.name], default=f.default, metavar="N", help=doc

@@ -8,7 +8,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
 
 1. roll the policy out in the arena, the behavior running as a shadow on the same percepts
    (its state and timers follow the trajectory), executing the behavior's action with
-   probability ``beta ** round`` and the policy's otherwise (:func:`collect_round`);
+   probability ``beta ** round`` and the policy's otherwise, the policy playing its most
+   probable action in one episode and sampling in the next (:func:`collect_round`): a clone is
+   deployed either way, and the states each way reaches differ;
 2. label every visited step with the behavior's action and state;
 3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
@@ -48,10 +50,11 @@ from opfor.data.store import (
     write_json_atomic,
     write_shard,
 )
-from opfor.errors import Diagnostics, OpforError
+from opfor.errors import Diagnostics, OpforError, did_you_mean
 from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
 
+ACTION_MODES = ("argmax", "sampled", "both")
 WORK = "dagger"
 STATE = "state.json"
 TMP = ".dagger-tmp"
@@ -72,7 +75,11 @@ class DaggerConfig:
     )
     episodes: int = field(50, "episodes the policy plays (and the behavior labels) each round", min=1)
     epochs: int = field(2, "epochs of each refit on the aggregated dataset, from the previous weights", min=1)
-    sample: bool = field(True, "sample the policy's actions in the rounds (false: the most probable)")
+    actions: str = field(
+        "both",
+        "how the policy acts in the rounds: argmax (its most probable action), sampled, or both "
+        "(alternate episodes), so the states of either way of acting are labelled",
+    )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
     eval_seed: int = field(1000, "seed of the closed-loop check's episodes (validation seeds)")
@@ -113,9 +120,12 @@ def collect_round(
     seed: int,
     beta: float,
     first_episode: int,
-    sample: bool = True,
+    actions: str = "both",
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
+
+    ``actions``: the policy plays its most probable action (``argmax``), samples it
+    (``sampled``), or alternates between the two from episode to episode (``both``).
 
     Every visited step is labelled with what the behavior, shadowing the trajectory on the same
     percepts, would do there (``actions``) and the state it is in (``label``); the observation,
@@ -125,7 +135,11 @@ def collect_round(
     from opfor.retention.check import shadow_of
 
     shadow = shadow_of(behavior)
-    agent = PolicyAgent(policy_run, deterministic=not sample, seed=seed)
+    agents = {
+        mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
+        for mode in ("argmax", "sampled")
+    }
+    modes = ["argmax", "sampled"] if actions == "both" else [actions]
     rng = np.random.default_rng([seed, 0xDA66E5])
     env = KillBoxEnv(config=arena)
     read = env.percept_reader.read
@@ -134,6 +148,7 @@ def collect_round(
     rows, returns, agree = [], [], 0
     for k in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, k))
+        agent = agents[modes[k % len(modes)]]
         shadow.reset()
         agent.reset()
         start, total, t = len(cols["actions"]), 0.0, 0
@@ -272,6 +287,11 @@ def dagger_clone(
     from opfor.policies import PolicyConfig, load_run
 
     dagger = dagger or DaggerConfig()
+    if dagger.actions not in ACTION_MODES:
+        raise OpforError(
+            f"--dagger-actions must be one of {', '.join(ACTION_MODES)}, got '{dagger.actions}'"
+            f"{did_you_mean(dagger.actions, ACTION_MODES)}"
+        )
     config = config or CloneConfig()
     out = Path(out)
     if (out / "run.json").exists():
@@ -322,7 +342,7 @@ def dagger_clone(
             r = len(read_meta(path).get("dagger", {}).get("rounds", [])) + 1
             beta = dagger.beta ** (fit + 1)
             data = collect_round(
-                run, behavior, arena, dagger.episodes, dagger.seed + r, beta, ds.num_episodes, dagger.sample
+                run, behavior, arena, dagger.episodes, dagger.seed + r, beta, ds.num_episodes, dagger.actions
             )
             info = add_round(
                 path,
@@ -334,7 +354,7 @@ def dagger_clone(
                     "policy": policy_cfg.kind,
                     "beta": beta,
                     "seed": dagger.seed + r,
-                    "sampled": dagger.sample,
+                    "actions": dagger.actions,
                     "agreement_in_round": data.agreement,
                     "returns": return_stats(data.returns),
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

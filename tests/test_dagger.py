@@ -64,7 +64,7 @@ def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(spars
     before = load_dataset(path)
     behavior = recorded_behavior(before)
     run = load_run(sparse.clone)
-    data = collect_round(run, behavior, ARENA, 3, 77, 0.0, before.num_episodes, sample=False)
+    data = collect_round(run, behavior, ARENA, 3, 77, 0.0, before.num_episodes, actions="argmax")
 
     # The same policy on the same seeds, driven by the evaluation loop: the very same steps.
     visited, executed = [], []
