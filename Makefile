@@ -17,23 +17,26 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-# The main job, end to end at demo scale (about 5 minutes on 2 cores): author -> record ->
-# clone -> refine -> retention report -> rerun recording. Outputs land in $(DEMO)/.
-# The full-scale runs (1M steps, paper-sized training) are in docs/results.md.
+# The main job, end to end at the tutorial's scale (docs/tutorial.md sections 7-11, the same
+# commands): author -> record -> clone with DAgger -> refine
+# under the retention constraint -> rerun recording -> retention report -> the headline table.
+# Outputs land in $(DEMO)/. The full-scale runs (1M steps, paper-sized training) are in docs/results.md.
 DEMO ?= out/demo
 demo: $(STAMP)
 	$(BIN)/opfor validate behaviors/*.yaml arenas/*.yaml
 	$(BIN)/opfor run behaviors/killbox_fsm.yaml --episodes 5 --seed 0
 	rm -rf $(DEMO)
-	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm --steps 100000 --workers 2
-	$(BIN)/opfor clone $(DEMO)/fsm --policy mlp-fs --out $(DEMO)/mlp-fs --epochs 4
-	$(BIN)/opfor refine $(DEMO)/mlp-fs --out $(DEMO)/mlp-fs-ppo --steps 30000 --bc-strength 1 \
-		--eval-every 10000 --eval-episodes 5 --final-episodes 10
-	# exit 3 means a retention rule failed: the report says which, and the demo goes on.
-	$(BIN)/opfor retention $(DEMO)/mlp-fs-ppo --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/mlp-fs \
+	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 100000 --workers 2
+	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 4 \
+		--dagger 3 --dagger-episodes 30 --dagger-epochs 2 --dagger-eval-episodes 10
+	# exit 3 means no evaluation point kept the rule: the run is written anyway and the demo goes on.
+	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.98' \
+		--bc-strength 0.5 --eval-every 10000 --eval-episodes 5 --final-episodes 10 || [ $$? -eq 3 ]
+	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/refined --episodes 1 --out $(DEMO)/compare.rrd
+	# exit 3 means a retention rule failed: the report says which, and the table below shows it.
+	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/clone \
 		--episodes 20 --out $(DEMO)/report || [ $$? -eq 3 ]
-	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/mlp-fs-ppo --episodes 1 --out $(DEMO)/compare.rrd
-	@echo "demo done: open $(DEMO)/report/report.html, and $(BIN)/rerun $(DEMO)/compare.rrd"
+	@$(BIN)/python tools/headline.py $(DEMO)/report $(DEMO)/compare.rrd
 
 # Graphviz draws `opfor show --format svg|png` (Debian's package): installed here when we are root
 # (CI is), else a note; its tests skip without it.

@@ -269,13 +269,8 @@ def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
     plain = refine(
         habit.clone, tmp_path / "p", quick(**fast, retain__constrain=False), progress=False, lines=False
     )
-    kept = refine(
-        habit.clone,
-        tmp_path / "c",
-        quick(**fast, constraint__ki=10.0, constraint__lambda_init=2.0, constraint__lambda_max=20.0),
-        progress=False,
-        lines=False,
-    )
+    # The shipped constraint settings (ki 10, multipliers from 0, capped at 5, undiscounted cost).
+    kept = refine(habit.clone, tmp_path / "c", quick(**fast), progress=False, lines=False)
 
     def last_rate(run):
         return run.metrics["evaluations"][-1]["rules"]["reload-before-turn"]["rate"]
@@ -285,4 +280,4 @@ def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
     assert last_rate(plain) < 0.85, last_rate(plain)  # plain PPO trades it away
     assert last_rate(kept) >= 0.92, last_rate(kept)
     lam = kept.metrics["evaluations"][-1]["constraint"]["reload-before-turn"]["lambda"]
-    assert lam > 2.0  # the multiplier rose to hold it
+    assert lam > 2.0  # the multiplier rose from 0 to hold it
