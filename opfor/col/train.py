@@ -50,23 +50,36 @@ EVAL_COLUMNS = [
 ]
 
 
+EVAL_LOCKSTEP = 20  # evaluation episodes played side by side, one batched forward per step
+
+
 def eval_seed(seed: int, episode: int) -> int:
     """The reset seed of evaluation episode ``episode`` of a run seeded ``seed``."""
     return int(np.random.SeedSequence([seed, episode, 0xC0]).generate_state(1)[0])
 
 
-def evaluate(model, env: gym.Env, seeds: list[int]) -> np.ndarray:
-    """Episode returns of the model's deterministic policy, one episode per reset seed."""
-    returns = np.empty(len(seeds))
-    for i, s in enumerate(seeds):
-        obs, _ = env.reset(seed=s)
-        total, done = 0.0, False
-        while not done:
-            action, _ = model.predict(obs, deterministic=True)
-            obs, reward, terminated, truncated, _ = env.step(action)
-            total += float(reward)
-            done = terminated or truncated
-        returns[i] = total
+def evaluate(model, envs: gym.Env | list[gym.Env], seeds: list[int]) -> np.ndarray:
+    """Episode returns of the model's deterministic policy, one episode per reset seed.
+
+    With several environments, ``len(envs)`` episodes run in lockstep and the policy acts for all
+    of them in one batched ``predict`` per step (SB3's per-call overhead is most of a step here).
+    A batched forward can differ from a one-row one in the last float bit, so a run always plays
+    its episodes in the same lockstep (:data:`EVAL_LOCKSTEP`) to stay reproducible.
+    """
+    envs = envs if isinstance(envs, list) else [envs]
+    returns = np.zeros(len(seeds))
+    for start in range(0, len(seeds), len(envs)):
+        chunk = list(range(start, min(start + len(envs), len(seeds))))
+        obs = {i: env.reset(seed=seeds[i])[0] for i, env in zip(chunk, envs, strict=False)}
+        live = dict(zip(chunk, envs, strict=False))
+        while live:
+            ids = list(live)
+            actions, _ = model.predict(np.stack([obs[i] for i in ids]), deterministic=True)
+            for i, action in zip(ids, actions, strict=True):
+                obs[i], reward, terminated, truncated, _ = live[i].step(action)
+                returns[i] += float(reward)
+                if terminated or truncated:
+                    del live[i]
     return returns
 
 
@@ -150,7 +163,7 @@ def make_model(
 class Evaluator:
     """Scores the model on the run's fixed evaluation episodes and keeps ``evaluations.csv``."""
 
-    env: gym.Env
+    envs: list[gym.Env]
     seeds: list[int]
     path: Path
     rows: list[dict[str, Any]]
@@ -158,7 +171,7 @@ class Evaluator:
 
     def __call__(self, model) -> dict[str, Any]:
         """Evaluate now; append and write the row."""
-        returns = evaluate(model, self.env, self.seeds)
+        returns = evaluate(model, self.envs, self.seeds)
         row = {
             "steps": int(model.num_timesteps),
             "updates": int(getattr(model, "_n_updates", 0)),
@@ -266,6 +279,21 @@ def _jsonable(settings: dict[str, Any]) -> dict[str, Any]:
     }
 
 
+def _check_same_arena(demos: Path, env: gym.Env) -> None:
+    """Kill-box demonstrations must come from the arena the run trains in."""
+    from opfor.col.demos import _arena_meta
+
+    here = _arena_meta(env)
+    if here is None or not (demos / "meta.json").is_file():
+        return
+    recorded = (json.loads((demos / "meta.json").read_text()).get("arena") or {}).get("sha256")
+    if recorded is not None and recorded != here["sha256"]:
+        raise OpforError(
+            f"{demos}: its demonstrations were recorded in another arena than this run's; "
+            "give the --arena they were recorded with"
+        )
+
+
 def _check_budget(steps: int, eval_every: int, eval_episodes: int) -> None:
     if steps < 1:
         raise OpforError(f"--steps must be at least 1, got {steps}")
@@ -289,6 +317,7 @@ def train_run(
     intervener=None,
     intervene: str | None = None,
     paper: bool = False,
+    arena: str | None = None,
     resume: bool = False,
     progress: bool = True,
     print_lines: bool = True,
@@ -298,7 +327,8 @@ def train_run(
     ``demos`` is a demonstrations directory or Minari id, or already loaded
     :class:`~opfor.col.demos.Demonstrations`; ``intervener`` (or the one named ``intervene``:
     ``keyboard``, ``lander-tilt[:RADIANS]``) may take over any step; ``paper`` runs
-    the paper's values where opfor's defaults depart from them (:data:`~opfor.col.methods.DEVIATIONS`).
+    the paper's values where opfor's defaults depart from them (:data:`~opfor.col.methods.DEVIATIONS`);
+    ``arena`` is an arena YAML of killbox-continuous (it must be the demonstrations' arena).
     """
     _check_budget(steps, eval_every, eval_episodes)
     th.set_num_threads(1)
@@ -319,6 +349,7 @@ def train_run(
             )
         overrides = {**meta.get("overrides", {}), **(overrides or {})}
         paper = bool(meta.get("paper", False))
+        arena = meta.get("arena", arena)
         if demos is None and meta.get("demos"):
             demos = meta["demos"]["source"]
     elif run.exists() and any(run.iterdir()):
@@ -329,7 +360,7 @@ def train_run(
         )
     if intervene is not None and intervener is not None:
         raise ValueError("give an intervener or its name, not both")
-    env = make_task_env(task, **({"render_mode": "rgb_array"} if intervene == "keyboard" else {}))
+    env = make_task_env(task, arena, **({"render_mode": "rgb_array"} if intervene == "keyboard" else {}))
     if intervene is not None:
         from opfor.col.intervention import make_intervener
 
@@ -341,12 +372,13 @@ def train_run(
         from opfor.col.demos import load_demonstrations
 
         demonstrations = load_demonstrations(demos, env)
+        _check_same_arena(Path(demos), env)
     elif spec.uses_demos:
         demonstrations = demos  # already loaded (the Python API)
     if intervener is not None and spec.algorithm == "dapg":
         raise OpforError("interventions need an off-policy method (not dapg)")
     run.mkdir(parents=True, exist_ok=True)
-    eval_env = make_task_env(task)
+    eval_envs = [make_task_env(task, arena) for _ in range(min(eval_episodes, EVAL_LOCKSTEP))]
     seeds = [eval_seed(seed, k) for k in range(eval_episodes)]
     tb = str(run / "tb")
     if resume:
@@ -378,6 +410,7 @@ def train_run(
                 "eval_every": eval_every,
                 "eval_episodes": eval_episodes,
                 "paper": paper,
+                "arena": arena,
                 "overrides": _jsonable(overrides or {}),
                 "settings": _jsonable(method_settings(spec, overrides, paper)),
                 "demos": _demos_summary(demonstrations),
@@ -389,7 +422,7 @@ def train_run(
     from stable_baselines3.common.logger import configure
 
     model.set_logger(configure(tb, ["tensorboard"]))
-    evaluator = Evaluator(eval_env, seeds, run / "evaluations.csv", rows, started)
+    evaluator = Evaluator(eval_envs, seeds, run / "evaluations.csv", rows, started)
     with _Display(steps, progress, print_lines, method, task) as display:
         if spec.uses_demos and model.pretrained_updates < model.pretrain_steps:
             model.pretrain(on_update=display.pretrain)
