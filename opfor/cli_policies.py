@@ -51,6 +51,7 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     _add_fields(p, CloneConfig, "training")
     _add_fields(p, PolicyConfig, "policy size", skip=_POLICY_SPECIAL)
     add_arena_option(p)
+    _add_dagger_options(p)
     p.add_argument("--resume", action="store_true", help="continue an interrupted clone into the same --out")
     p.add_argument(
         "--threads",
@@ -84,6 +85,17 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         default=300,
         help="decisions of a rollout on which onnxruntime must choose torch's actions (0: skip; default 300)",
     )
+    p.add_argument(
+        "--shield",
+        action="append",
+        metavar="RULE",
+        help="put a shield of this per-decision rule, and the behavior, into the graph (repeatable)",
+    )
+    p.add_argument(
+        "--behavior",
+        metavar="FILE",
+        help="the shield's behavior (default: the one the run's data was recorded with)",
+    )
     p.set_defaults(func=cmd_export)
 
 
@@ -102,6 +114,40 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tu
             metavar=f.name.upper(),
             help=f"{f.metadata['doc']} (default {f.default})",
         )
+
+
+def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
+    """``--dagger ROUNDS`` and ``--dagger-*`` for the other DaggerConfig fields (opfor.dagger)."""
+    from opfor.dagger import DaggerConfig
+
+    group = parser.add_argument_group("DAgger (label the policy's own trajectories with the behavior)")
+    hints = typing.get_type_hints(DaggerConfig)
+    for f in dataclasses.fields(DaggerConfig):
+        flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
+        doc = f"{f.metadata['doc']} (default {f.default})"
+        if f.name == "actions":
+            modes = ("argmax", "sampled", "both")
+            group.add_argument(flag, dest="dagger_actions", default=f.default, choices=modes, help=doc)
+        else:
+            group.add_argument(
+                flag, dest=f"dagger_{f.name}", type=hints[f.name], default=f.default, metavar="N", help=doc
+            )
+
+
+def _dagger_config(args: argparse.Namespace):
+    from opfor.dagger import DaggerConfig
+
+    cfg = DaggerConfig(
+        **{f.name: getattr(args, f"dagger_{f.name}") for f in dataclasses.fields(DaggerConfig)}
+    )
+    for f in dataclasses.fields(cfg):
+        lo, hi, value = f.metadata.get("min"), f.metadata.get("max"), getattr(cfg, f.name)
+        flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
+        if lo is not None and value < lo:
+            raise OpforError(f"{flag} must be at least {lo}, got {value}")
+        if hi is not None and value > hi:
+            raise OpforError(f"{flag} must be at most {hi}, got {value}")
+    return cfg
 
 
 def _fields(args: argparse.Namespace, cls: type, base: dict, **extra):
@@ -134,16 +180,32 @@ def cmd_clone(args: argparse.Namespace) -> int:
     arena = arena_from_args(args) if args.arena else None
     if args.threads is not None and args.threads < 0:
         raise OpforError(f"--threads must be at least 0, got {args.threads}")
-    run = clone(
-        args.dataset,
-        args.out,
-        policy,
-        config,
-        arena=arena,
-        resume=args.resume,
-        progress=not args.no_progress,
-        threads=args.threads,
-    )
+    dagger = _dagger_config(args)
+    if dagger.rounds:
+        from opfor.dagger import dagger_clone
+
+        run = dagger_clone(
+            args.dataset,
+            args.out,
+            policy,
+            config,
+            dagger,
+            arena=arena,
+            resume=args.resume,
+            progress=not args.no_progress,
+            threads=args.threads,
+        )
+    else:
+        run = clone(
+            args.dataset,
+            args.out,
+            policy,
+            config,
+            arena=arena,
+            resume=args.resume,
+            progress=not args.no_progress,
+            threads=args.threads,
+        )
     m = run.metrics
     if args.json:
         from opfor.cli import print_json
@@ -214,6 +276,35 @@ def cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _export_shielded(run, args: argparse.Namespace) -> int:
+    from opfor.export import check_shielded_export, export_onnx
+    from opfor.refinement.shield import run_behavior, shield_rules
+
+    behavior = run_behavior(run, args.behavior)
+    rules = shield_rules(behavior, args.shield)
+    path = export_onnx(run, args.onnx, shield=(behavior, rules))
+    frames, obs_dim = run.policy.observation_space.shape
+    print(
+        f"{path}: inputs 'window' float32 (batch, {frames}, {obs_dim}) and the shield's carried state "
+        f"('behavior_state', 'time_in_state', 'pending', 'history'); outputs 'action' (shielded), "
+        f"'policy_action', 'overridden', 'probs', 'value' and the next carried state; shield of "
+        f"{', '.join(r.name for r in rules)} with behavior '{behavior.name}'"
+    )
+    if args.check_steps:
+        c = check_shielded_export(run, path, behavior, rules, args.check_steps)
+        print(
+            f"onnxruntime chose the Python ShieldedAgent's action at {c['agree']} of {c['total']} decisions "
+            f"of a rollout; the shield overrode the policy at {c['overrides']} of them "
+            f"({c['onnx_overrides']} in the graph)"
+        )
+        if c["agree"] != c["total"] or c["overrides"] != c["onnx_overrides"]:
+            raise OpforError(
+                f"{path}: the exported shield disagrees with the Python one at "
+                f"{c['total'] - c['agree']} of {c['total']} decisions"
+            )
+    return 0
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
@@ -229,6 +320,10 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise OpforError(Diagnostic(Location(args.onnx), "--onnx names a directory; give a .onnx file"))
     use_torch_threads()
     run = load_run(args.run)
+    if args.shield:
+        return _export_shielded(run, args)
+    if args.behavior:
+        raise OpforError("--behavior is the shield's behavior; it needs --shield RULE")
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape
     print(f"{path}: input 'window' float32 (batch, {frames}, {obs_dim}); outputs 'action', 'probs', 'value'")
