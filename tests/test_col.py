@@ -6,7 +6,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from col_helpers import pendulum_demos
+from col_helpers import pendulum_demos, play
 from stable_baselines3 import TD3
 
 from opfor.col.algorithm import CoL
@@ -234,3 +234,22 @@ def test_the_policy_switches_mode_only_when_it_changes():
     policy.set_training_mode(False)  # unchanged: no walk over the modules
     policy.set_training_mode(True)
     assert calls == [True]
+
+
+def test_bc_pretraining_clones_even_when_the_online_bc_weight_is_zero():
+    from opfor.col.methods import METHODS
+    from opfor.col.train import make_model
+
+    # A demonstrator whose torque is a function of the state: cloning it beats predicting zero.
+    demos = play(gym.make("Pendulum-v1"), lambda obs, rng: np.clip([-obs[2]], -2, 2), 1, 0)
+    overrides = {"net_arch": [16, 16], "batch_size": 32, "pretrain_steps": 300}
+    model = make_model(METHODS["bc+ddpg"], gym.make("Pendulum-v1"), demos, seed=0, overrides=overrides)
+    assert model.lambda_bc == 0.0  # plain DDPG once online
+    obs, act = th.as_tensor(demos.observations), th.as_tensor(demos.actions / 2.0)
+
+    def bc_loss() -> float:
+        with th.no_grad():
+            return float(((model.actor(obs) - act) ** 2).mean())
+
+    model.pretrain()
+    assert bc_loss() < 0.3 * float((act**2).mean())

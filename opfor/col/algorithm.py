@@ -95,7 +95,7 @@ class CoL(DemoOffPolicyAlgorithm):
     :param lambda_q: weight of the critic's 1-step TD loss (paper 1)
     :param lambda_l2: weight of the L2 regularisation of both networks (paper 1e-5)
     :param pretrain_steps: updates on expert data before any rollout (paper 2e4)
-    :param pretrain_loss: ``"combined"`` (the paper's) or ``"bc"`` (only λ_BC·L_BC: the BC baselines)
+    :param pretrain_loss: ``"combined"`` (the paper's) or ``"bc"`` (only L_BC, at weight 1: the BC baselines)
     :param n_critics: 1 (DDPG, CoL) or 2 (TD3's clipped double Q)
     :param policy_delay: critic updates per actor and target update (1; TD3 2)
     :param target_policy_noise: std of TD3's target smoothing noise (0: none)
@@ -249,7 +249,8 @@ class CoL(DemoOffPolicyAlgorithm):
     def losses(self, batch: Batch, update_actor: bool = True, bc_only: bool = False) -> dict[str, th.Tensor]:
         """Every term of the combined loss on ``batch``, weighted sums as ``actor`` and ``critic``.
 
-        ``bc_only`` keeps only λ_BC·L_BC (and the actor's L2): the pre-training of the BC baselines.
+        ``bc_only`` keeps only L_BC at weight 1 (and the actor's L2): the pre-training of the BC
+        baselines, whatever ``lambda_bc`` (which weighs the online phase; ``bc+ddpg`` sets it to 0).
         """
         obs, act = batch.observations, batch.actions
         out: dict[str, th.Tensor] = {}
@@ -287,7 +288,9 @@ class CoL(DemoOffPolicyAlgorithm):
             rows = slice(None) if self.bc_all_rows else slice(0, batch.n_expert)
             out["bc"] = ((pi[rows] - act[rows]) ** 2).mean() if (self.bc_all_rows or batch.n_expert) else zero
             out["l2_actor"] = l2_of(self._actor_weights)
-            actor_loss = self.lambda_bc * out["bc"] + self.lambda_l2 * out["l2_actor"]
+            # BC pre-training clones at full weight: lambda_bc weighs the online phase (bc+ddpg: 0).
+            bc_weight = 1.0 if bc_only else self.lambda_bc
+            actor_loss = bc_weight * out["bc"] + self.lambda_l2 * out["l2_actor"]
             if not bc_only:
                 # The actor term must not move the critic: its parameters stop recording here.
                 q_pi = frozen_forward(self.critic.q1_forward, self._critic_params, obs, pi)
