@@ -30,13 +30,16 @@ demo: $(STAMP)
 	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 4 \
 		--dagger 3 --dagger-episodes 30 --dagger-epochs 2 --dagger-eval-episodes 10
 	# exit 3 means no evaluation point kept the rule: the run is written anyway and the demo goes on.
-	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.98' \
+	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.95' \
 		--bc-strength 0.5 --eval-every 10000 --eval-episodes 5 --final-episodes 10 || [ $$? -eq 3 ]
 	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/refined --episodes 1 --out $(DEMO)/compare.rrd
 	# exit 3 means a retention rule failed: the report says which, and the table below shows it.
 	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/clone \
 		--episodes 20 --out $(DEMO)/report || [ $$? -eq 3 ]
-	@$(BIN)/python tools/headline.py $(DEMO)/report $(DEMO)/compare.rrd
+	# The refined policy as `opfor export --shield reload-on-forward` ships it.
+	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --shield reload-on-forward \
+		--episodes 20 --out $(DEMO)/report-shielded || [ $$? -eq 3 ]
+	@$(BIN)/python tools/headline.py $(DEMO)/report $(DEMO)/report-shielded $(DEMO)/compare.rrd
 
 # Graphviz draws `opfor show --format svg|png` (Debian's package): installed here when we are root
 # (CI is), else a note; its tests skip without it.

@@ -118,16 +118,16 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tu
 
 def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
     """``--dagger ROUNDS`` and ``--dagger-*`` for the other DaggerConfig fields (opfor.dagger)."""
-    from opfor.dagger import DaggerConfig
+    from opfor.dagger import ACTION_MODES, KEEP, DaggerConfig
 
     group = parser.add_argument_group("DAgger (label the policy's own trajectories with the behavior)")
     hints = typing.get_type_hints(DaggerConfig)
     for f in dataclasses.fields(DaggerConfig):
         flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
         doc = f"{f.metadata['doc']} (default {f.default})"
-        if f.name == "actions":
-            modes = ("argmax", "sampled", "both")
-            group.add_argument(flag, dest="dagger_actions", default=f.default, choices=modes, help=doc)
+        if f.name in ("actions", "keep"):
+            choices = ACTION_MODES if f.name == "actions" else KEEP
+            group.add_argument(flag, dest=f"dagger_{f.name}", default=f.default, choices=choices, help=doc)
         else:
             group.add_argument(
                 flag, dest=f"dagger_{f.name}", type=hints[f.name], default=f.default, metavar="N", help=doc

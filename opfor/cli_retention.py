@@ -14,6 +14,7 @@ from rich.console import Console
 from rich.table import Table
 
 from opfor.cli_authoring import check_episodes, check_out_dir, check_seed, load_checked_behavior
+from opfor.errors import OpforError
 from opfor.retention.rules import apply_thresholds, format_rate, load_rules, parse_retain
 
 EXIT_RULE_FAILED = 3
@@ -67,6 +68,14 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         action="store_true",
         help="policies sample their actions (seeded by --seed) instead of taking the most probable",
     )
+    p.add_argument(
+        "--shield",
+        action="append",
+        default=[],
+        metavar="RULE",
+        help="POLICY plays through a shield of this per-decision rule of --behavior, as "
+        "'opfor export --shield' ships it (repeatable); the overrides are printed",
+    )
     p.set_defaults(func=cmd_retention)
 
 
@@ -89,8 +98,11 @@ def cmd_retention(args: argparse.Namespace) -> int:
     def source(spec: str | None):
         return None if spec is None else load_source(spec, stochastic=args.stochastic, seed=args.seed)
 
+    checked = source(args.policy)
+    if args.shield:
+        checked = _shielded(checked, behavior, args.shield)
     report = build_report(
-        source(args.policy),
+        checked,
         behavior,
         against=source(args.against),
         arena=args.arena,
@@ -102,8 +114,26 @@ def cmd_retention(args: argparse.Namespace) -> int:
     for w in report.warnings:
         print(f"warning: {w}", file=sys.stderr)
     print_rule_table(report)
+    if args.shield:
+        st = checked.agent.stats
+        print(
+            f"shield: {st.overrides:,} overrides in {st.decisions:,} decisions "
+            f"({st.overrides / max(1, st.decisions):.2%}; {st.overrides / args.episodes:.1f} an episode)"
+        )
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0 if report.passed else EXIT_RULE_FAILED
+
+
+def _shielded(source, behavior, names: list[str]):
+    """``source`` (a policy run) acting through a ShieldedAgent of ``names``, renamed to say so."""
+    from dataclasses import replace
+
+    from opfor.refinement.shield import ShieldedAgent, shield_rules
+
+    if source.kind != "policy":
+        raise OpforError(f"{source.path}: --shield wraps a policy run; this is a {source.kind}")
+    agent = ShieldedAgent(source.agent, behavior, shield_rules(behavior, names))
+    return replace(source, name=f"{source.name} + shield", agent=agent)
 
 
 def print_rule_table(report) -> None:

@@ -16,13 +16,18 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
 4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate.
 
+The run is the fit with the highest closed-loop agreement (``dagger.keep``; ``last``: the last
+fit): a refit on a grown dataset can be worse than the one before it (measured at the tutorial's
+scale: 96.4% after the second round, 91.1% after the third), and the check runs on validation
+seeds, never the test seeds.
+
 After every fit the policy's closed-loop agreement with the behavior (argmax actions, the
 behavior as shadow) and its retention rates are measured on fixed validation seeds and printed.
 Windows (``mlp-fs``, ``gpt2``) come for free: a round's shards are whole episodes, so the
 windows the refit gathers reach back exactly as far as the policy saw.
 
-Intermediate fits live in ``RUN/dagger/fit-K`` (each resumable like any clone); the last fit is
-the run itself. An interrupted DAgger clone continues with ``--resume``: finished fits and rounds
+Every fit lives in ``RUN/dagger/fit-K`` (each resumable like any clone); the kept one is copied
+into the run itself. An interrupted DAgger clone continues with ``--resume``: finished fits and rounds
 are kept, a round whose shards were not all written is collected again.
 """
 
@@ -55,6 +60,7 @@ from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
+KEEP = ("best", "last")
 WORK = "dagger"
 STATE = "state.json"
 TMP = ".dagger-tmp"
@@ -83,6 +89,11 @@ class DaggerConfig:
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
     eval_seed: int = field(1000, "seed of the closed-loop check's episodes (validation seeds)")
+    keep: str = field(
+        "best",
+        "which fit becomes the run: best (the highest closed-loop agreement on the check's validation "
+        "episodes) or last",
+    )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""
@@ -287,11 +298,12 @@ def dagger_clone(
     from opfor.policies import PolicyConfig, load_run
 
     dagger = dagger or DaggerConfig()
-    if dagger.actions not in ACTION_MODES:
-        raise OpforError(
-            f"--dagger-actions must be one of {', '.join(ACTION_MODES)}, got '{dagger.actions}'"
-            f"{did_you_mean(dagger.actions, ACTION_MODES)}"
-        )
+    for flag, value, allowed in (("actions", dagger.actions, ACTION_MODES), ("keep", dagger.keep, KEEP)):
+        if value not in allowed:
+            raise OpforError(
+                f"--dagger-{flag} must be one of {', '.join(allowed)}, got '{value}'"
+                f"{did_you_mean(value, allowed)}"
+            )
     config = config or CloneConfig()
     out = Path(out)
     if (out / "run.json").exists():
@@ -315,7 +327,7 @@ def dagger_clone(
     started = time.perf_counter()
     prev = None
     for fit in range(dagger.rounds + 1):
-        target = out if fit == dagger.rounds else work / f"fit-{fit}"
+        target = work / f"fit-{fit}"
         ds = load_dataset(path, verify=False)
         if (target / "run.json").exists():
             run = load_run(target)
@@ -365,7 +377,25 @@ def dagger_clone(
             write_json_atomic(work / STATE, state)
         log(round_line(fit, check, data))
         prev = run
-    metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), **state}}
+    agreements = [f["agreement"] for f in state["fits"]]
+    kept = len(agreements) - 1 if dagger.keep == "last" else int(np.argmax(agreements))
+    run = load_run(work / f"fit-{kept}")
+    if kept != dagger.rounds:
+        log(f"dagger: kept fit {kept}, the highest closed-loop agreement ({100 * agreements[kept]:.1f}%)")
+    metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), "kept_fit": kept, **state}}
     metrics["dagger"]["seconds"] = time.perf_counter() - started
+    # run.json last: a run dir with run.json is a finished run.
+    for name in sorted(p.name for p in run.path.iterdir() if p.is_file()):
+        if name not in ("run.json", "metrics.json", "checkpoint.pt"):
+            shutil.copy2(run.path / name, out / name)
     write_json_atomic(out / "metrics.json", metrics)
+    record = json.loads((run.path / "run.json").read_text())
+    # The run's dataset is the aggregate, every round included (what refinement's BC reads); an
+    # earlier fit was trained on fewer rounds of it, and says which.
+    record["dataset"] |= {
+        "sha256": load_dataset(path, verify=False).sha256,
+        "trained_on_sha256": record["dataset"]["sha256"],
+        "dagger_fit": kept,
+    }
+    write_json_atomic(out / "run.json", record)
     return load_run(out)

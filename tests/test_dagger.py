@@ -7,6 +7,7 @@ away and backs off: the one-observation ``mlp`` clone leaves the recorded states
 
 from __future__ import annotations
 
+import json
 import shutil
 from dataclasses import replace
 from pathlib import Path
@@ -114,8 +115,13 @@ def test_a_round_raises_closed_loop_agreement(sparse, tmp_path, capsys):
     assert main(args) == 0
     printed = capsys.readouterr().out
     assert "dagger fit 0: closed-loop agreement" in printed and "dagger fit 1:" in printed
-    fits = load_run(out).metrics["dagger"]["fits"]
+    dagger = load_run(out).metrics["dagger"]
+    fits = dagger["fits"]
     assert fits[1]["agreement"] > fits[0]["agreement"] + 0.1, fits
+    # The run is the fit of the highest closed-loop agreement, copied whole.
+    assert dagger["kept_fit"] == 1
+    kept = Path(fits[1]["run"])
+    assert (out / "policy.safetensors").read_bytes() == (kept / "policy.safetensors").read_bytes()
     assert main(["dataset", "info", str(path)]) == 0
     assert "DAgger round 1: " in capsys.readouterr().out
     # The run is finished; a resumed command refuses to overwrite it, and extending the recording
@@ -132,3 +138,37 @@ def test_dagger_options_are_checked(sparse, tmp_path, capsys):
     assert "--dagger-beta must be at most 1.0, got 1.5" in capsys.readouterr().err
     assert main([*args, "--dagger-episodes", "0"]) == 1
     assert "--dagger-episodes must be at least 1, got 0" in capsys.readouterr().err
+
+
+def test_an_earlier_fit_with_higher_agreement_is_the_run_and_refinement_can_read_it(
+    sparse, tmp_path, monkeypatch
+):
+    import opfor.dagger as dagger
+    from opfor.clone import CloneConfig
+    from opfor.refinement import RefineConfig, with_overrides
+    from opfor.refinement.plan import make_plan
+
+    measured = dagger.closed_loop
+
+    def falling(run, *args):
+        check = measured(run, *args)
+        fit = int(Path(run.path).name.split("-")[1])
+        return {**check, "agreement": 0.9 - 0.1 * fit}  # each refit scores lower
+
+    monkeypatch.setattr(dagger, "closed_loop", falling)
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    out = tmp_path / "run"
+    cfg = dagger.DaggerConfig(rounds=1, episodes=2, eval_episodes=1)
+    run = dagger.dagger_clone(
+        path, out, sparse.policy, CloneConfig(epochs=1), cfg, progress=False, log=lambda _: None
+    )
+    assert run.metrics["dagger"]["kept_fit"] == 0
+    fit0 = out / "dagger" / "fit-0"
+    assert (out / "policy.safetensors").read_bytes() == (fit0 / "policy.safetensors").read_bytes()
+    record = json.loads((out / "run.json").read_text())["dataset"]
+    assert record["sha256"] == load_dataset(path).sha256  # the aggregate, with the round
+    assert record["trained_on_sha256"] == json.loads((fit0 / "run.json").read_text())["dataset"]["sha256"]
+    assert record["trained_on_sha256"] != record["sha256"]
+    # refinement's BC finds the aggregate the run names
+    plan = make_plan(load_run(out), tmp_path / "r", with_overrides(RefineConfig(), {"bc.strength": 0.5}))
+    assert plan.dataset.sha256 == record["sha256"]

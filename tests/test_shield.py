@@ -170,3 +170,20 @@ def test_export_with_the_shield_acts_as_the_python_agent(weak, tmp_path, capsys)
     assert '"reload-on-forward"' in meta["opfor.shield.rules"] and "history" in meta["opfor.shield.initial"]
     assert main(["export", str(weak.run), "--onnx", str(tmp_path / "x.onnx"), "--behavior", str(FSM)]) == 1
     assert "--behavior is the shield's behavior; it needs --shield RULE" in capsys.readouterr().err
+
+
+def test_retention_checks_the_shielded_policy_as_it_ships(weak, tmp_path, capsys):
+    import json
+
+    out = tmp_path / "report"
+    args = ["retention", str(weak.run), "--behavior", str(FSM), "--episodes", "3", "--seed", "5"]
+    assert main([*args, "--stochastic", "--out", str(out), "--shield", "reload-on-forward"]) in (0, 3)
+    printed = capsys.readouterr().out
+    checked = json.loads((out / "retention.json").read_text())["sources"][1]
+    assert checked["name"] == "weak (sampled) + shield"
+    rule = {r["name"]: r for r in checked["rules"]}["reload-on-forward"]
+    assert rule["triggers"] > 10 and rule["rate"] == 1.0, rule
+    assert "shield: " in printed and " overrides in " in printed
+    behavior_args = ["retention", str(FSM), "--behavior", str(FSM), "--episodes", "1"]
+    assert main([*behavior_args, "--out", str(tmp_path / "b"), "--shield", "reload-on-forward"]) == 1
+    assert "--shield wraps a policy run" in capsys.readouterr().err

@@ -3,7 +3,8 @@
 The cheap, deterministic steps (validate, run, record, dataset info) run at the tutorial's own
 scale and their quoted numbers are checked exactly. The learning steps (clone with DAgger,
 refine, retention, inspect) run the very command lines of the tutorial at a reduced scale (fewer
-epochs, rounds, decisions and episodes: the substitutions in ``REDUCED``), which checks that each
+epochs, rounds, decisions and episodes, a smaller network: the substitutions in ``REDUCED`` and
+``REDUCED_EXTRA``), which checks that each
 works as written and ends as the tutorial says; their figures at full scale are measured ones
 (docs/results.md, "The tutorial's path").
 """
@@ -36,7 +37,11 @@ REDUCED = {
     "retention": {"--episodes": "2"},
     "inspect": {},
 }
-REDUCED_EXTRA = {"refine": ["--envs", "2", "--n-steps", "256", "--critic-warmup-steps", "0"]}
+REDUCED_EXTRA = {
+    # a small network: the step is checked to run as written, not to learn
+    "clone": ["--frames", "4", "--hidden", "32", "--head-hidden", "32"],
+    "refine": ["--envs", "2", "--n-steps", "256", "--critic-warmup-steps", "0"],
+}
 
 
 def commands() -> list[list[str]]:

@@ -1,10 +1,14 @@
-"""The demo's last word: one table of the machine, the clone and the refined policy from a retention report.
+"""The demo's last word: one table of the machine, the clone and the refined policy from retention reports.
 
-    python tools/headline.py REPORT_DIR [RRD]
+    python tools/headline.py REPORT_DIR [REPORT_DIR ...] [RRD]
 
-Reads ``REPORT_DIR/retention.json`` (written by ``opfor retention ... --against CLONE --out
-REPORT_DIR``) and prints, per source, the mean and lowest episode return and each rule's rate on
-the report's episodes, then where the report and the rerun recording are.
+Reads each ``REPORT_DIR/retention.json`` (written by ``opfor retention ... --out REPORT_DIR``)
+and prints, per source, the mean and lowest episode return and each rule's rate on the reports'
+episodes, then where the reports and the rerun recording are. The first report gives the
+machine's row; each report adds the sources not already in the table, in the pipeline's order
+(``opfor retention REFINED --against CLONE`` lists the refined policy first: the clone comes
+before it), so a second report of the shielded policy (``opfor retention REFINED --shield RULE``)
+adds one row.
 """
 
 from __future__ import annotations
@@ -14,42 +18,52 @@ import sys
 from pathlib import Path
 
 
-def headline(report: Path) -> str:
+def headline(reports: list[Path]) -> str:
     """The table as markdown (what the README shows)."""
-    data = json.loads((report / "retention.json").read_text())
-    names = [r["name"] for r in data["sources"][0]["rules"]]
+    first = json.loads((reports[0] / "retention.json").read_text())
+    names = [r["name"] for r in first["sources"][0]["rules"]]
     lines = [
-        f"{data['episodes']} episodes of seed {data['seed']} (policies marked sampled sample their actions):",
+        f"{first['episodes']} episodes of seed {first['seed']} "
+        "(policies marked sampled sample their actions):",
         "",
         "| | mean return | lowest episode | " + " | ".join(names) + " |",
         "|---|---|---|" + "---|" * len(names),
     ]
-    reference, checked, *against = data["sources"]
-    # `opfor retention REFINED --against CLONE` lists the refined policy first: the table reads
-    # in the pipeline's order, machine, then the --against sources, then the checked one.
-    for s in [reference, *against, checked]:
-        rates = {r["name"]: r["rate"] for r in s["rules"]}
-        cells = ["n/a" if rates.get(n) is None else f"{100 * rates[n]:.1f}%" for n in names]
-        who = f"machine ({data['behavior']['name']})" if s is reference else s["name"]
-        lines.append(
-            f"| {who} | {s['returns']['mean']:.2f} | {s['returns']['min']:.0f} | " + " | ".join(cells) + " |"
-        )
+    seen: set[str] = set()
+    for i, report in enumerate(reports):
+        data = first if i == 0 else json.loads((report / "retention.json").read_text())
+        if (data["episodes"], data["seed"]) != (first["episodes"], first["seed"]):
+            raise SystemExit(f"{report}: other episodes than {reports[0]}; the rows would not compare")
+        reference, checked, *against = data["sources"]
+        for s in ([reference] if i == 0 else []) + [*against, checked]:
+            who = f"machine ({data['behavior']['name']})" if s is reference else s["name"]
+            if who in seen:
+                continue
+            seen.add(who)
+            rates = {r["name"]: r["rate"] for r in s["rules"]}
+            cells = ["n/a" if rates.get(n) is None else f"{100 * rates[n]:.1f}%" for n in names]
+            returns = f"{s['returns']['mean']:.2f} | {s['returns']['min']:.0f}"
+            lines.append(f"| {who} | {returns} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def main(argv: list[str]) -> int:
-    """Print the table and where the report and recording are."""
-    if not argv or not (Path(argv[0]) / "retention.json").is_file():
+    """Print the table and where the reports and recording are."""
+    reports = [Path(a) for a in argv if (Path(a) / "retention.json").is_file()]
+    rrd = [a for a in argv if a.endswith(".rrd")]
+    if not reports or len(reports) + len(rrd) != len(argv):
         print(
-            "usage: python tools/headline.py REPORT_DIR [RRD]  (REPORT_DIR holds retention.json)",
+            "usage: python tools/headline.py REPORT_DIR [REPORT_DIR ...] [RRD]  (each REPORT_DIR holds "
+            "retention.json)",
             file=sys.stderr,
         )
         return 1
-    report = Path(argv[0])
-    print(headline(report))
-    print(f"\nreport: {report / 'report.html'}")
-    if len(argv) > 1:
-        print(f"rerun recording: {argv[1]} (open it with .venv/bin/rerun {argv[1]})")
+    print(headline(reports))
+    print()
+    for report in reports:
+        print(f"report: {report / 'report.html'}")
+    for path in rrd:
+        print(f"rerun recording: {path} (open it with .venv/bin/rerun {path})")
     return 0
 
 

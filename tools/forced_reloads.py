@@ -1,0 +1,87 @@
+"""What keeping ``reload-on-forward`` costs, measured on a policy's own trajectories.
+
+    python tools/forced_reloads.py SOURCE [SOURCE ...] [--episodes 50] [--seed 0] [--sampled]
+
+SOURCE is a run dir or a behavior file. Each is rolled out on the episodes of ``opfor run
+--seed S`` and, per episode, the tool counts the decisions that start moving forward, those that
+keep the rule (the previous action was a reload) and those that break it, and prices what the
+rule would have forced at each broken one: a reload before that step, which the arena pays +1
+for when a shot was fired since the last reload and charges 2 for when none was
+(docs/results.md, "What the rule costs"). The priced figure leaves out the decision the reload
+takes, so the return a rule-keeping version of the trajectory could reach is at most
+``return - forced cost``. One line per source, ``name metric=value ...``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+import numpy as np
+
+from opfor.arena import ACTIONS, ArenaConfig
+from opfor.evaluate import rollout
+from opfor.retention.check import load_source
+
+FORWARD, RELOAD = ACTIONS.index("forward"), ACTIONS.index("reload")
+
+
+def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, float]:
+    """Per-episode means of the forward starts, the rule's verdicts and the forced reloads' price."""
+    source = load_source(spec, stochastic=sampled, seed=seed)
+    arena = source.arena or ArenaConfig()
+    per_episode: list[dict[str, float]] = []
+    counts: dict[str, float] = {}
+    prev = [-1]
+
+    def on_step(env, obs: np.ndarray, action: int, reward: float) -> None:
+        shot_since_reload = obs[-1] > 0.5  # the observation's last value (KillBoxEnv's docstring)
+        if action == FORWARD and prev[0] != FORWARD and prev[0] != -1:
+            counts["starts"] += 1
+            if prev[0] == RELOAD:
+                counts["kept"] += 1
+            else:
+                counts["broken"] += 1
+                counts["forced_cost"] += -1.0 if shot_since_reload else 2.0
+        if action == RELOAD and not shot_since_reload:
+            counts["wasted_reloads"] += 1
+        counts["return"] += reward
+        prev[0] = action
+
+    class Counting:
+        def reset(self) -> None:
+            if counts:
+                per_episode.append(dict(counts))
+            counts.update(starts=0, kept=0, broken=0, forced_cost=0.0, wasted_reloads=0, **{"return": 0.0})
+            prev[0] = -1
+            source.agent.reset()
+
+        def act(self, obs, percepts):
+            return source.agent.act(obs, percepts)
+
+    rollout(Counting(), arena, episodes, seed, on_step=on_step)
+    per_episode.append(dict(counts))
+    mean = {k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]}
+    starts = sum(e["starts"] for e in per_episode)
+    mean["rule_rate"] = sum(e["kept"] for e in per_episode) / starts if starts else float("nan")
+    mean["return_if_kept_at_most"] = mean["return"] - mean["forced_cost"]
+    return mean
+
+
+def main(argv: list[str]) -> int:
+    """Print one line per source."""
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("sources", nargs="+", metavar="SOURCE")
+    p.add_argument("--episodes", type=int, default=50)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--sampled", action="store_true", help="sample the policies' actions")
+    args = p.parse_args(argv)
+    for spec in args.sources:
+        m = measure(spec, args.episodes, args.seed, args.sampled)
+        mode = "sampled" if args.sampled else "argmax"
+        print(f"forced_reloads source={spec} mode={mode} " + " ".join(f"{k}={v:.2f}" for k, v in m.items()))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
