@@ -181,31 +181,23 @@ def cmd_clone(args: argparse.Namespace) -> int:
     if args.threads is not None and args.threads < 0:
         raise OpforError(f"--threads must be at least 0, got {args.threads}")
     dagger = _dagger_config(args)
+    fit = clone
     if dagger.rounds:
+        from functools import partial
+
         from opfor.dagger import dagger_clone
 
-        run = dagger_clone(
-            args.dataset,
-            args.out,
-            policy,
-            config,
-            dagger,
-            arena=arena,
-            resume=args.resume,
-            progress=not args.no_progress,
-            threads=args.threads,
-        )
-    else:
-        run = clone(
-            args.dataset,
-            args.out,
-            policy,
-            config,
-            arena=arena,
-            resume=args.resume,
-            progress=not args.no_progress,
-            threads=args.threads,
-        )
+        fit = partial(dagger_clone, dagger=dagger)
+    run = fit(
+        args.dataset,
+        args.out,
+        policy,
+        config,
+        arena=arena,
+        resume=args.resume,
+        progress=not args.no_progress,
+        threads=args.threads,
+    )
     m = run.metrics
     if args.json:
         from opfor.cli import print_json

@@ -281,3 +281,15 @@ def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
     assert last_rate(kept) >= 0.92, last_rate(kept)
     lam = kept.metrics["evaluations"][-1]["constraint"]["reload-before-turn"]["lambda"]
     assert lam > 2.0  # the multiplier rose from 0 to hold it
+
+
+def test_forced_reloads_prices_nothing_for_the_machine_and_counts_its_starts():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("forced_reloads", ROOT / "tools" / "forced_reloads.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    m = tool.measure(str(FSM), episodes=2, seed=0, sampled=False)
+    assert m["starts"] > 10 and m["kept"] == m["starts"] and m["broken"] == 0 and m["rule_rate"] == 1.0
+    assert m["forced_cost"] == 0.0 and m["return_if_kept_at_most"] == m["return"]
+    assert 0 < m["kept_unseen"] < m["kept"] and m["wasted_reloads"] > 0

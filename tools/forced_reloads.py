@@ -9,7 +9,9 @@ rule would have forced at each broken one: a reload before that step, which the 
 for when a shot was fired since the last reload and charges 2 for when none was
 (docs/results.md, "What the rule costs"). The priced figure leaves out the decision the reload
 takes, so the return a rule-keeping version of the trajectory could reach is at most
-``return - forced cost``. One line per source, ``name metric=value ...``.
+``return - forced cost``. ``kept_unseen`` counts the kept starts whose reload left the
+observation unchanged: there a one-observation policy saw the same input at the reload and at
+the forward step. One line per source, ``name metric=value ...``.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
     per_episode: list[dict[str, float]] = []
     counts: dict[str, float] = {}
     prev = [-1]
+    prev_obs = [np.zeros(0)]
 
     def on_step(env, obs: np.ndarray, action: int, reward: float) -> None:
         shot_since_reload = obs[-1] > 0.5  # the observation's last value (KillBoxEnv's docstring)
@@ -40,6 +43,9 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
             counts["starts"] += 1
             if prev[0] == RELOAD:
                 counts["kept"] += 1
+                # The reload changed nothing a one-observation policy sees: the same input asked
+                # for a reload one decision earlier.
+                counts["kept_unseen"] += bool(np.array_equal(obs, prev_obs[0]))
             else:
                 counts["broken"] += 1
                 counts["forced_cost"] += -1.0 if shot_since_reload else 2.0
@@ -47,12 +53,14 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
             counts["wasted_reloads"] += 1
         counts["return"] += reward
         prev[0] = action
+        prev_obs[0] = obs.copy()
 
     class Counting:
         def reset(self) -> None:
             if counts:
                 per_episode.append(dict(counts))
-            counts.update(starts=0, kept=0, broken=0, forced_cost=0.0, wasted_reloads=0, **{"return": 0.0})
+            counts.update(starts=0, kept=0, kept_unseen=0, broken=0, forced_cost=0.0, wasted_reloads=0)
+            counts["return"] = 0.0
             prev[0] = -1
             source.agent.reset()
 

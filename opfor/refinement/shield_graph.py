@@ -86,6 +86,16 @@ class Percepts(nn.Module):
         )
 
 
+# The grammar's arithmetic on tensors; a division or modulo by 0 is 0, as the Python evaluator's.
+ARITHMETIC = {
+    "+": torch.add,
+    "-": torch.sub,
+    "*": torch.mul,
+    "/": lambda x, y: torch.where(y != 0, x / torch.where(y != 0, y, 1.0), 0.0),
+    "%": lambda x, y: torch.where(y != 0, torch.remainder(x, torch.where(y != 0, y, 1.0)), 0.0),
+}
+
+
 def _truth(x: torch.Tensor) -> torch.Tensor:
     return ((x != 0) & ~torch.isnan(x)).double()
 
@@ -118,11 +128,7 @@ def _compile_condition(node: Node, names: dict[str, int]) -> Fn:
             ">=": lambda x, y: (x >= y).double(),
             "==": lambda x, y: (x == y).double(),
             "!=": lambda x, y: (x != y).double(),
-            "+": torch.add,
-            "-": torch.sub,
-            "*": torch.mul,
-            "/": lambda x, y: torch.where(y != 0, x / torch.where(y != 0, y, 1.0), 0.0),
-            "%": lambda x, y: torch.where(y != 0, torch.remainder(x, torch.where(y != 0, y, 1.0)), 0.0),
+            **ARITHMETIC,
         }
         op = ops[n.op]
         return lambda ctx: op(a(ctx), b(ctx))
@@ -244,14 +250,7 @@ class RuleCheck(nn.Module):
         if n.op in cmp:
             op = cmp[n.op]
             return (lambda ctx: op(a(ctx), b(ctx)).double()), CONDITION
-        arith = {
-            "+": torch.add,
-            "-": torch.sub,
-            "*": torch.mul,
-            "/": lambda x, y: torch.where(y != 0, x / torch.where(y != 0, y, 1.0), 0.0),
-            "%": lambda x, y: torch.where(y != 0, torch.remainder(x, torch.where(y != 0, y, 1.0)), 0.0),
-        }
-        op = arith[n.op]
+        op = ARITHMETIC[n.op]
         return (lambda ctx: op(a(ctx), b(ctx))), NUMBER
 
     def _name(self, name: str) -> tuple[Fn, str]:
