@@ -35,7 +35,9 @@ methods:
       refine:
         eval: {deterministic: true}
         bc: {strength: 0.5}
-        retain: {rules: [reload-on-forward>=0.95], penalty: 4.0}
+        # constrain: false keeps it the penalty recipe the runs were made with (the constraint, issue
+        # 14, came later and is on by default): cpu-constrained.yaml measures the constraint.
+        retain: {rules: [reload-on-forward>=0.95], penalty: 4.0, constrain: false}
   - name: Transformer+BC
     kind: bc+ppo
     settings:
