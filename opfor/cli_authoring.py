@@ -20,7 +20,7 @@ from opfor.behavior import Behavior, build_behavior, load_behavior
 from opfor.behavior.base import RULES_KIND
 from opfor.behavior.explain import stuck_warning
 from opfor.behavior.tree import check_library, is_library
-from opfor.errors import Diagnostic, Diagnostics, Location, OpforError
+from opfor.errors import Diagnostic, Diagnostics, Location, OpforError, did_you_mean
 from opfor.evaluate import BehaviorAgent, EpisodeResult, explain_rollout, rollout, summarize
 from opfor.yamlio import check_mapping, load_yaml_text, read_text
 
@@ -84,9 +84,14 @@ def load_checked_behavior(path: str | Path) -> Behavior:
     return behavior
 
 
+FILE_KINDS = ("state_machine", "behavior_tree", "arena", RULES_KIND, "sweep", "compare")
+"""What ``kind:`` a file ``opfor validate`` checks can say (a behavior without one is a state machine)."""
+
+
 def validate_file(path: str) -> str:
     """Check everything one file holds (an arena, a behavior and its rules, a tree library, a rules
-    file); print its warnings; return what it is. OpforError with every problem found."""
+    file, a sweep or compare file); print its warnings; return what it is. OpforError with every
+    problem found."""
     from opfor.retention.rules import check_rules_file, load_rules
 
     text = read_text(path, "YAML file")
@@ -98,6 +103,20 @@ def validate_file(path: str) -> str:
     if kind == RULES_KIND:
         rules = check_rules_file(path, VOCABULARY)
         return f"rules file, {_count(len(rules), 'rule')}"
+    if kind in ("sweep", "compare"):
+        from opfor.experiments import load_experiment
+
+        config = load_experiment(path)
+        if kind == "sweep":
+            return f"sweep, {_count(len(config.space), 'parameter')}"
+        return f"compare, {_count(len(config.methods), 'method')} x {_count(len(config.seeds), 'seed')}"
+    if kind not in FILE_KINDS:
+        raise OpforError(
+            Diagnostic(
+                node.value_loc("kind"),
+                f"unknown kind '{kind}'{did_you_mean(str(kind), FILE_KINDS)}; kinds are: {', '.join(FILE_KINDS)}",
+            )
+        )
     if kind == "behavior_tree" and is_library(node):
         diags = Diagnostics()
         subtrees = check_library(node, path, text, VOCABULARY, diags)

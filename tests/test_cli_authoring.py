@@ -35,6 +35,22 @@ def test_validate_reports_every_bad_file_and_exits_1(tmp_path, capsys):
     assert "2 of 3 files have errors" in err
 
 
+def test_validate_checks_experiment_files_and_names_every_kind(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(ROOT)  # experiment files name their behavior relative to the repository
+    assert main(["validate", "tools/experiments/cpu.yaml", "tools/experiments/gpt2.yaml"]) == 0
+    out = capsys.readouterr().out
+    assert "cpu.yaml: ok (compare, 6 methods x 5 seeds)" in out and "gpt2.yaml: ok (sweep, 13 parameters)" in out
+    broken = tmp_path / "cmp.yaml"
+    broken.write_text("kind: compare\nbehavior: behaviors/killbox_fsm.yaml\nrunz: 5\nmethods: []\n")
+    typo = tmp_path / "typo.yaml"
+    typo.write_text("kind: retension\n")
+    assert main(["validate", str(broken), str(typo)]) == 1
+    err = capsys.readouterr().err
+    assert f"{broken}:3:1: error: unknown key 'runz' (did you mean 'runs'?)" in err
+    assert f"{typo}:1:7: error: unknown kind 'retension' (did you mean 'retention'?); kinds are: " in err
+    assert "arena, retention, sweep, compare" in err
+
+
 def test_arena_value_out_of_bounds(tmp_path, capsys):
     arena = tmp_path / "arena.yaml"
     arena.write_text("kind: arena\nepisode_steps: -5\ndt: fast\n")
