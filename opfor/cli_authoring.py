@@ -114,7 +114,8 @@ def validate_file(path: str) -> str:
         raise OpforError(
             Diagnostic(
                 node.value_loc("kind"),
-                f"unknown kind '{kind}'{did_you_mean(str(kind), FILE_KINDS)}; kinds are: {', '.join(FILE_KINDS)}",
+                f"unknown kind '{kind}'{did_you_mean(str(kind), FILE_KINDS)}; "
+                f"kinds are: {', '.join(FILE_KINDS)}",
             )
         )
     if kind == "behavior_tree" and is_library(node):

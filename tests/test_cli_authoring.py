@@ -39,7 +39,8 @@ def test_validate_checks_experiment_files_and_names_every_kind(tmp_path, capsys,
     monkeypatch.chdir(ROOT)  # experiment files name their behavior relative to the repository
     assert main(["validate", "tools/experiments/cpu.yaml", "tools/experiments/gpt2.yaml"]) == 0
     out = capsys.readouterr().out
-    assert "cpu.yaml: ok (compare, 6 methods x 5 seeds)" in out and "gpt2.yaml: ok (sweep, 13 parameters)" in out
+    assert "cpu.yaml: ok (compare, 6 methods x 5 seeds)" in out
+    assert "gpt2.yaml: ok (sweep, 13 parameters)" in out
     broken = tmp_path / "cmp.yaml"
     broken.write_text("kind: compare\nbehavior: behaviors/killbox_fsm.yaml\nrunz: 5\nmethods: []\n")
     typo = tmp_path / "typo.yaml"
