@@ -13,7 +13,6 @@ import signal
 import subprocess
 import sys
 import time
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -21,8 +20,8 @@ import numpy as np
 import pytest
 import torch
 import yaml
+from refine_helpers import TINY_ENEMIES
 
-from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.errors import OpforError
 from opfor.policies import load_run
@@ -32,14 +31,7 @@ from opfor.typedconfig import to_plain
 ROOT = Path(__file__).resolve().parents[1]
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 
-BASE = ArenaConfig()
-ARENA = replace(
-    BASE,
-    name="tiny-enemies",
-    size=30.0,
-    soldiers=replace(BASE.soldiers, count=24, enemy_fraction=1.0),
-    episode_steps=200,
-)
+ARENA = TINY_ENEMIES
 
 # Small and quick: rollouts of 4 x 256 decisions, evaluation every 2 rollouts.
 QUICK = {

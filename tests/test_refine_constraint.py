@@ -9,15 +9,14 @@ keeps them.
 from __future__ import annotations
 
 import csv
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from refine_helpers import TINY_ENEMIES
 
-from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.policies import load_run
 from opfor.refinement import RefineConfig, refine, with_overrides
@@ -136,14 +135,7 @@ def test_cost_advantage_and_combined_advantage():
 
 # -- a constrained refinement ---------------------------------------------------------------------------
 
-BASE = ArenaConfig()
-ARENA = replace(
-    BASE,
-    name="tiny-enemies",
-    size=30.0,
-    soldiers=replace(BASE.soldiers, count=24, enemy_fraction=1.0),
-    episode_steps=200,
-)
+ARENA = TINY_ENEMIES
 TURN_RULE = """\
   reload-before-turn:
     description: Whenever it starts turning towards an enemy, it has just reloaded.
