@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 
 import numpy as np
@@ -21,6 +20,7 @@ from opfor.cli_authoring import (
 from opfor.cli_inspect import add_rerun_options, check_rerun_options, log_recording
 from opfor.data import dataset_info, export_minari, load_dataset, record_dataset, split_dataset
 from opfor.errors import OpforError
+from opfor.threads import usable_cores
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +36,8 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--workers",
         type=int,
-        default=os.cpu_count() or 1,
-        help="parallel recording processes (default: one per core); the data does not depend on it",
+        default=usable_cores(),
+        help="parallel recording processes (default: one per usable core); the data does not depend on it",
     )
     p.add_argument("--seed", type=int, default=0, help="seed; episode k uses episode_seed(seed, k)")
     p.add_argument("--resume", action="store_true", help="continue an interrupted or smaller recording")

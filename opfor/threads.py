@@ -19,6 +19,11 @@ DEFAULT_THREADS = 1
 """Threads every opfor command gives torch and onnxruntime unless told otherwise."""
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity mask: fewer than the machine's under taskset)."""
+    return len(os.sched_getaffinity(0))
+
+
 def resolve_threads(threads: int | None = None) -> int:
     """The thread count: ``threads`` if given, else ``$OMP_NUM_THREADS``, else 1; 0 means every core."""
     if threads is None:
@@ -26,7 +31,7 @@ def resolve_threads(threads: int | None = None) -> int:
         threads = int(env) if env.isdigit() else DEFAULT_THREADS
     if threads < 0:
         raise ValueError(f"threads must be at least 0, got {threads}")
-    return threads if threads > 0 else len(os.sched_getaffinity(0))
+    return threads if threads > 0 else usable_cores()
 
 
 def use_torch_threads(threads: int | None = None) -> int:

@@ -76,3 +76,17 @@ def test_onnx_session_uses_one_thread(tmp_path, monkeypatch):
     options = session.get_session_options()
     assert options.intra_op_num_threads == 1
     assert options.inter_op_num_threads == 1
+
+
+def test_record_workers_default_to_the_cores_the_process_may_use():
+    import subprocess
+    import sys
+
+    # Under taskset (or a container's CPU set) the machine's core count would overcommit the cores.
+    code = (
+        "import os; os.sched_setaffinity(0, {min(os.sched_getaffinity(0))});"
+        "from opfor.cli import build_parser;"
+        "print(build_parser().parse_args(['record', 'b.yaml', '--out', 'd']).workers)"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "1"
