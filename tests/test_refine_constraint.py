@@ -9,15 +9,14 @@ keeps them.
 from __future__ import annotations
 
 import csv
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from refine_helpers import TINY_ENEMIES
 
-from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.policies import load_run
 from opfor.refinement import RefineConfig, refine, with_overrides
@@ -136,14 +135,7 @@ def test_cost_advantage_and_combined_advantage():
 
 # -- a constrained refinement ---------------------------------------------------------------------------
 
-BASE = ArenaConfig()
-ARENA = replace(
-    BASE,
-    name="tiny-enemies",
-    size=30.0,
-    soldiers=replace(BASE.soldiers, count=24, enemy_fraction=1.0),
-    episode_steps=200,
-)
+ARENA = TINY_ENEMIES
 TURN_RULE = """\
   reload-before-turn:
     description: Whenever it starts turning towards an enemy, it has just reloaded.
@@ -281,3 +273,15 @@ def test_constrained_ppo_keeps_a_habit_plain_ppo_drops(habit, tmp_path):
     assert last_rate(kept) >= 0.92, last_rate(kept)
     lam = kept.metrics["evaluations"][-1]["constraint"]["reload-before-turn"]["lambda"]
     assert lam > 2.0  # the multiplier rose from 0 to hold it
+
+
+def test_forced_reloads_prices_nothing_for_the_machine_and_counts_its_starts():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("forced_reloads", ROOT / "tools" / "forced_reloads.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    m = tool.measure(str(FSM), episodes=2, seed=0, sampled=False)
+    assert m["starts"] > 10 and m["kept"] == m["starts"] and m["broken"] == 0 and m["rule_rate"] == 1.0
+    assert m["forced_cost"] == 0.0 and m["return_if_kept_at_most"] == m["return"]
+    assert 0 < m["kept_unseen"] < m["kept"] and m["wasted_reloads"] > 0
