@@ -101,11 +101,15 @@ def test_the_bc_loss_reads_expert_rows_only():
     for _ in range(20):
         t.add_agent(np.zeros((1, 3)), np.ones((1, 1)), [0.0], np.zeros((1, 3)), [0.0])
     idx = t.sample_rows(np.random.default_rng(1), 4, 12)
-    before = model.losses(t.batch(idx))["bc"]
+
+    def bc_loss() -> float:
+        return model.losses(t.batch(idx))["bc"].item()
+
+    before = bc_loss()
     t.rows[t.expert_capacity :, t.cols["act"]] = -1.0  # every agent action changes
-    assert float(model.losses(t.batch(idx))["bc"]) == pytest.approx(float(before))
+    assert bc_loss() == pytest.approx(before)
     t.rows[: t.n_expert, t.cols["act"]] += 0.5  # an expert action changes: the loss does
-    assert float(model.losses(t.batch(idx))["bc"]) != pytest.approx(float(before))
+    assert bc_loss() != pytest.approx(before)
 
 
 def test_sum_tree_samples_in_proportion_to_priority():
