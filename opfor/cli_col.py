@@ -95,9 +95,21 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
         help="learning curves (PNG) and a results table over runs",
         description="Group runs by task and method (their seeds), draw the mean curve with a min-max band "
         "per method, and table the final return (mean ± std, 95%% CI), the steps to reach 200 and 250, "
-        "the hand-over check and the wall time.",
+        "the hand-over check, the wall time, and each method's return minus CoL's paired by seed.",
     )
     p.add_argument("runs", nargs="+", metavar="RUN", help="run directories of 'opfor col train'")
+    p.add_argument(
+        "--at",
+        type=int,
+        metavar="STEPS",
+        help="compare at this budget: each run up to its last point at or before it",
+    )
+    p.add_argument(
+        "--at-seconds",
+        type=float,
+        metavar="S",
+        help="compare at equal wall time: each run up to its last point at or before S seconds",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="writes curves.png, results.md, results.json")
     p.add_argument("--json", action="store_true", help="print results.json")
     p.set_defaults(func=cmd_compare)
@@ -160,7 +172,7 @@ def cmd_compare(args: argparse.Namespace) -> int:
     """Write the figure and the tables, print the Markdown table."""
     from opfor.col.compare import compare_runs, markdown_table
 
-    summary = compare_runs(args.runs, args.out)
+    summary = compare_runs(args.runs, args.out, at_steps=args.at, at_seconds=args.at_seconds)
     if args.json:
         print(json.dumps(summary, indent=2))
     else:

@@ -112,6 +112,25 @@ def test_the_bc_loss_reads_expert_rows_only():
     assert bc_loss() != pytest.approx(before)
 
 
+def test_the_q_filter_keeps_the_expert_rows_the_critic_rates_above_the_actor_online_only():
+    model = CoL("MlpPolicy", gym.make("Pendulum-v1"), pendulum_demos(1), seed=2, q_filter=True, **TINY)
+    t = model.table
+    for _ in range(20):
+        t.add_agent(np.zeros((1, 3)), np.ones((1, 1)), [0.0], np.zeros((1, 3)), [0.0])
+    batch = t.batch(t.sample_rows(np.random.default_rng(1), 6, 12))
+    obs, act = batch.observations[:6], batch.actions[:6]
+    with th.no_grad():
+        pi = model.actor(obs)
+        keep = model.critic.q1_forward(obs, act) > model.critic.q1_forward(obs, pi)
+    assert 0 < int(keep.sum()) < 6  # this seed's batch has rows on both sides
+    hand = (((pi - act) ** 2) * keep).mean()
+    online = model.losses(batch, online=True)
+    assert online["bc"].item() == pytest.approx(hand.item(), rel=1e-5)
+    assert online["q_filter_kept"].item() == pytest.approx(keep.float().mean().item())
+    # pre-training (and q_filter off) imitates every expert row
+    assert model.losses(batch)["bc"].item() == pytest.approx(((pi - act) ** 2).mean().item(), rel=1e-5)
+
+
 def test_sum_tree_samples_in_proportion_to_priority():
     tree = SumTree(5)
     tree.set(np.array([0, 1, 2, 3, 4, 4]), np.array([1.0, 0.0, 3.0, 0.0, 9.0, 4.0]))  # row 4: last write

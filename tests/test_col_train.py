@@ -11,7 +11,7 @@ from col_helpers import lander_demos, pendulum_demos
 from opfor.cli import main
 from opfor.col.compare import compare_runs
 from opfor.col.methods import METHODS
-from opfor.col.train import read_rows, train_run
+from opfor.col.train import read_rows, train_run, write_json, write_rows
 from opfor.errors import OpforError
 
 # Tiny networks and batches, so that a few hundred steps of every method take seconds.
@@ -154,6 +154,53 @@ def test_demonstrations_that_do_not_fit_get_one_line(tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and "Traceback" not in err and len(err.strip().splitlines()) <= 2, err
         assert not (tmp_path / "run").exists()
+
+
+def _fake_run(folder, method: str, seed: int, returns: list[float], every: int = 1000):
+    """A run directory as ``opfor col train`` leaves it, with the given evaluation curve."""
+    folder.mkdir(parents=True)
+    meta = {"kind": "opfor-col-run", "task": "lunar-dense", "method": method, "seed": seed}
+    write_json(folder / "run.json", {**meta, "pretrained_updates": 10 if method == "col" else 0})
+    rows = [
+        {
+            "steps": k * every,
+            "updates": 0,
+            "seconds": 10.0 * (k + 1),
+            "mean_return": r,
+            "std_return": 0.0,
+            "min_return": r,
+            "max_return": r,
+            "episodes": 5,
+        }
+        for k, r in enumerate(returns)
+    ]
+    write_rows(folder / "evaluations.csv", rows)
+    return folder
+
+
+def test_compare_cuts_at_a_budget_or_a_wall_time_and_pairs_each_method_with_col(tmp_path, capsys):
+    runs = [
+        _fake_run(tmp_path / "col-0", "col", 0, [100, 150, 200, 260]),
+        _fake_run(tmp_path / "col-1", "col", 1, [110, 120, 210, 240]),
+        _fake_run(tmp_path / "ddpg-0", "ddpg", 0, [-100, 50, 60]),
+        _fake_run(tmp_path / "ddpg-1", "ddpg", 1, [-90, 0, 90]),
+    ]
+    rows = {g["method"]: g for g in compare_runs(runs, tmp_path / "all")["groups"]}
+    assert rows["col"]["final_mean"] == 250 and rows["col"]["steps_to_250"] == 3000
+    # ddpg ends at 2000 steps: paired with col's point at 2000 on each seed
+    assert rows["ddpg"]["paired"]["diffs"] == [60 - 200, 90 - 210]
+    assert rows["ddpg"]["paired"]["ci95"] is not None
+    cut = {g["method"]: g for g in compare_runs(runs, tmp_path / "at", at_steps=1500)["groups"]}
+    assert cut["col"]["final_mean"] == 135 and cut["col"]["final_steps"] == 1000
+    assert cut["ddpg"]["paired"]["diffs"] == [50 - 150, 0 - 120]
+    wall = {g["method"]: g for g in compare_runs(runs, tmp_path / "w", at_seconds=35)["groups"]}
+    assert wall["col"]["final_steps"] == 2000 and wall["col"]["steps_to_250"] is None
+    assert main(["col", "compare", *map(str, runs), "--out", str(tmp_path / "c"), "--at", "-1"]) == 1
+    assert "must not be negative" in capsys.readouterr().err
+    assert main(["col", "compare", *map(str, runs), "--out", str(tmp_path / "c"), "--at-seconds", "5"]) == 1
+    assert "no evaluation point within the cut" in capsys.readouterr().err
+    assert main(["col", "compare", *map(str, runs), "--out", str(tmp_path / "c"), "--at", "2000"]) == 0
+    assert "| lunar-dense | ddpg | 2 | 2k |" in capsys.readouterr().out
 
 
 def test_compare_refuses_what_is_not_a_run(tmp_path, capsys):

@@ -108,6 +108,8 @@ class CoL(DemoOffPolicyAlgorithm):
     :param per_eps: priority added to |TD error| (1e-6)
     :param per_expert_bonus: extra priority of expert rows (DDPGfD's ε_D; 0: none)
     :param random_warmup: act uniformly at random for the first ``learning_starts`` steps (SB3's warm-up)
+    :param q_filter: online, the BC loss keeps only the expert rows where the critic rates the
+        expert's action above the actor's, Q(s, a) > Q(s, π(s)) (Nair et al. 2018's Q-filter)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CoLPolicy}
@@ -150,6 +152,7 @@ class CoL(DemoOffPolicyAlgorithm):
         per_eps: float = 1e-6,
         per_expert_bonus: float = 0.0,
         random_warmup: bool = False,
+        q_filter: bool = False,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -200,6 +203,7 @@ class CoL(DemoOffPolicyAlgorithm):
         self.per_alpha, self.per_beta0, self.per_eps = per_alpha, per_beta0, per_eps
         self.per_expert_bonus = per_expert_bonus
         self.random_warmup = random_warmup
+        self.q_filter = q_filter
         self.pretrained_updates = 0  # pre-training updates done (a resumed run does not redo them)
         self._init_memories()
         self._demonstrations = demonstrations
@@ -246,11 +250,14 @@ class CoL(DemoOffPolicyAlgorithm):
         return ["policy", "actor.optimizer", "critic.optimizer"], []
 
     # -- the loss ---------------------------------------------------------------------------------
-    def losses(self, batch: Batch, update_actor: bool = True, bc_only: bool = False) -> dict[str, th.Tensor]:
+    def losses(
+        self, batch: Batch, update_actor: bool = True, bc_only: bool = False, online: bool = False
+    ) -> dict[str, th.Tensor]:
         """Every term of the combined loss on ``batch``, weighted sums as ``actor`` and ``critic``.
 
         ``bc_only`` keeps only L_BC at weight 1 (and the actor's L2): the pre-training of the BC
         baselines, whatever ``lambda_bc`` (which weighs the online phase; ``bc+ddpg`` sets it to 0).
+        ``online`` marks an update after pre-training, where ``q_filter`` applies.
         """
         obs, act = batch.observations, batch.actions
         out: dict[str, th.Tensor] = {}
@@ -285,15 +292,24 @@ class CoL(DemoOffPolicyAlgorithm):
         actor_loss = zero
         if update_actor:
             pi = self.actor(obs)
+            # The actor term must not move the critic: its parameters stop recording here.
+            q_pi = None if bc_only else frozen_forward(self.critic.q1_forward, self._critic_params, obs, pi)
             rows = slice(None) if self.bc_all_rows else slice(0, batch.n_expert)
-            out["bc"] = ((pi[rows] - act[rows]) ** 2).mean() if (self.bc_all_rows or batch.n_expert) else zero
+            if self.bc_all_rows or batch.n_expert:
+                sq = (pi[rows] - act[rows]) ** 2
+                if self.q_filter and online and q_pi is not None:
+                    # Imitate the expert only where the critic rates its action above the actor's.
+                    keep = (qs[0][rows].detach() > q_pi[rows].detach()).to(sq.dtype)
+                    out["q_filter_kept"] = keep.mean()
+                    sq = sq * keep
+                out["bc"] = sq.mean()
+            else:
+                out["bc"] = zero
             out["l2_actor"] = l2_of(self._actor_weights)
             # BC pre-training clones at full weight: lambda_bc weighs the online phase (bc+ddpg: 0).
             bc_weight = 1.0 if bc_only else self.lambda_bc
             actor_loss = bc_weight * out["bc"] + self.lambda_l2 * out["l2_actor"]
-            if not bc_only:
-                # The actor term must not move the critic: its parameters stop recording here.
-                q_pi = frozen_forward(self.critic.q1_forward, self._critic_params, obs, pi)
+            if q_pi is not None:
                 out["a"] = -q_pi.mean()
                 if self.q_normalized_alpha is not None:
                     out["a"] = out["a"] * (
@@ -305,8 +321,10 @@ class CoL(DemoOffPolicyAlgorithm):
         out["actor"], out["critic"] = actor_loss, critic_loss
         return out
 
-    def _update(self, batch: Batch, update_actor: bool, bc_only: bool = False) -> dict[str, th.Tensor]:
-        terms = self.losses(batch, update_actor, bc_only)
+    def _update(
+        self, batch: Batch, update_actor: bool, bc_only: bool = False, online: bool = False
+    ) -> dict[str, th.Tensor]:
+        terms = self.losses(batch, update_actor, bc_only, online)
         self.actor.optimizer.zero_grad(set_to_none=True)
         self.critic.optimizer.zero_grad(set_to_none=True)
         (terms["actor"] + terms["critic"]).backward()
@@ -351,7 +369,7 @@ class CoL(DemoOffPolicyAlgorithm):
         for _ in range(gradient_steps):
             self._n_updates += 1
             batch = self._next_batch(batch_size, expert_only=False)
-            terms = self._update(batch, update_actor=self._n_updates % self.policy_delay == 0)
+            terms = self._update(batch, update_actor=self._n_updates % self.policy_delay == 0, online=True)
             if self.prioritized:
                 self._update_priorities(batch, terms["td"])
             self._accumulate(sums, terms)

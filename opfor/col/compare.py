@@ -6,6 +6,12 @@ the lowest to the highest seed. The table gives, per method, the final return (t
 seed's last evaluation point, ± the standard deviation over seeds, and a 95% t-interval), the first
 step at which the mean curve reaches 200 and 250, the wall time, and the hand-over check: the
 lowest evaluation point after pre-training against the pre-trained policy's return − 10%.
+Each other method's row also gives its final return minus CoL's, paired by seed (the same
+evaluation episodes) at the method's last step, with a 95% t-interval over the shared seeds.
+
+``at_steps`` cuts every run after its last point at or before that many environment steps (the
+same budget for runs of different lengths); ``at_seconds`` after its last point at or before that
+wall time (the equal-wall-time comparison).
 """
 
 from __future__ import annotations
@@ -13,7 +19,7 @@ from __future__ import annotations
 import json
 import math
 from collections import defaultdict
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -88,6 +94,36 @@ def load_run(path: str | Path) -> RunCurve:
     )
 
 
+def cut(run: RunCurve, at_steps: int | None = None, at_seconds: float | None = None) -> RunCurve | None:
+    """The run's points up to ``at_steps`` steps and ``at_seconds`` wall time (None: no point left)."""
+    keep = np.ones(len(run.steps), dtype=bool)
+    if at_steps is not None:
+        keep &= run.steps <= at_steps
+    if at_seconds is not None:
+        keep &= run.seconds <= at_seconds
+    n = len(keep) if keep.all() else int(np.argmin(keep))  # the points before the first one cut
+    if n == 0:
+        return None
+    return replace(run, steps=run.steps[:n], returns=run.returns[:n], seconds=run.seconds[:n])
+
+
+def paired_against(group: Group, reference: Group) -> dict[str, Any] | None:
+    """The group's final return minus the reference's at the same step, per shared seed, with a t-interval."""
+    ref = {r.seed: r for r in reference.runs}
+    diffs = []
+    for run in group.runs:
+        other = ref.get(run.seed)
+        if other is None or other.steps[-1] < run.steps[-1]:
+            continue
+        diffs.append(float(run.returns[-1] - np.interp(run.steps[-1], other.steps, other.returns)))
+    if not diffs:
+        return None
+    d = np.array(diffs)
+    half = t95(len(d)) * d.std(ddof=1) / math.sqrt(len(d)) if len(d) > 1 else math.nan
+    ci = [float(d.mean() - half), float(d.mean() + half)] if len(d) > 1 else None
+    return {"against": reference.method, "mean": float(d.mean()), "ci95": ci, "diffs": d.tolist()}
+
+
 def t95(n: int) -> float:
     """The two-sided 95% t quantile for ``n`` samples."""
     return _T95.get(n - 1, 1.96) if n > 1 else math.nan
@@ -142,16 +178,24 @@ def markdown_table(rows: list[dict[str, Any]]) -> str:
     """The results as a Markdown table."""
     lines = [
         "| task | method | seeds | steps | final return (mean ± std) | 95% CI "
-        "| to 200 | to 250 | hand-over | wall |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| to 200 | to 250 | hand-over | wall | − col, paired (95% CI) |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         ci = "—" if r["final_ci95"] is None else f"[{r['final_ci95'][0]:.0f}, {r['final_ci95'][1]:.0f}]"
         held = {None: "—", True: "held", False: "dropped"}[r["handover_held"]]
+        paired = r.get("paired")
+        vs = "—"
+        if paired is not None:
+            vs = f"{paired['mean']:+.1f}"
+            if paired["ci95"] is not None:
+                vs += f" [{paired['ci95'][0]:+.0f}, {paired['ci95'][1]:+.0f}]"
+            n = len(paired["diffs"])
+            vs += f" ({n} seed{'s' if n > 1 else ''})"
         lines.append(
             f"| {r['task']} | {r['method']} | {len(r['seeds'])} | {r['final_steps'] / 1000:.0f}k | "
             f"{r['final_mean']:.1f} ± {r['final_std']:.1f} | {ci} | {_fmt_steps(r['steps_to_200'])} | "
-            f"{_fmt_steps(r['steps_to_250'])} | {held} | {r['seconds_mean'] / 60:.0f} min |"
+            f"{_fmt_steps(r['steps_to_250'])} | {held} | {r['seconds_mean'] / 60:.0f} min | {vs} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -188,13 +232,22 @@ def plot(groups: list[Group], path: Path) -> None:
     tmp.replace(path)
 
 
-def compare_runs(runs: list[str | Path], out: str | Path) -> dict[str, Any]:
-    """Group the runs, write ``curves.png``, ``results.md`` and ``results.json`` into ``out``."""
+def compare_runs(
+    runs: list[str | Path],
+    out: str | Path,
+    at_steps: int | None = None,
+    at_seconds: float | None = None,
+) -> dict[str, Any]:
+    """Group the runs (cut at ``at_steps``/``at_seconds``); write curves.png, results.md, results.json."""
     if not runs:
         raise OpforError("give at least one run directory to compare")
+    if (at_steps is not None and at_steps < 0) or (at_seconds is not None and at_seconds < 0):
+        raise OpforError("--at and --at-seconds must not be negative")
     groups: dict[tuple[str, str], Group] = defaultdict(lambda: Group("", ""))
     for path in runs:
-        run = load_run(path)
+        run = cut(load_run(path), at_steps, at_seconds)
+        if run is None:
+            raise OpforError(f"{path}: no evaluation point within the cut (--at / --at-seconds)")
         g = groups[(run.task, run.method)]
         g.task, g.method = run.task, run.method
         if any(r.seed == run.seed for r in g.runs):
@@ -202,10 +255,19 @@ def compare_runs(runs: list[str | Path], out: str | Path) -> dict[str, Any]:
         g.runs.append(run)
     ordered = sorted(groups.values(), key=lambda g: (g.task, g.method != "col", g.method))
     rows = [summarize(g) for g in ordered]
+    for g, row in zip(ordered, rows, strict=True):
+        reference = groups.get((g.task, "col"))
+        if reference is not None and g.method != "col":
+            row["paired"] = paired_against(g, reference)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     plot(ordered, folder / "curves.png")
     (folder / "results.md").write_text(markdown_table(rows))
-    summary = {"groups": rows, "runs": [str(r.path) for g in ordered for r in g.runs]}
+    summary = {
+        "groups": rows,
+        "runs": [str(r.path) for g in ordered for r in g.runs],
+        "at_steps": at_steps,
+        "at_seconds": at_seconds,
+    }
     write_json(folder / "results.json", summary)
     return summary
