@@ -128,7 +128,14 @@ def test_the_q_filter_keeps_the_expert_rows_the_critic_rates_above_the_actor_onl
     assert online["bc"].item() == pytest.approx(hand.item(), rel=1e-5)
     assert online["q_filter_kept"].item() == pytest.approx(keep.float().mean().item())
     # pre-training (and q_filter off) imitates every expert row
-    assert model.losses(batch)["bc"].item() == pytest.approx(((pi - act) ** 2).mean().item(), rel=1e-5)
+    full = ((pi - act) ** 2).mean().item()
+    assert model.losses(batch)["bc"].item() == pytest.approx(full, rel=1e-5)
+    # with a warm-up, the filtered rows keep a weight falling from 1 to 0 over the first steps
+    model.q_filter_warmup, model.num_timesteps = 100, 25
+    eased = (((pi - act) ** 2) * (keep + 0.75 * ~keep)).mean().item()
+    assert model.losses(batch, online=True)["bc"].item() == pytest.approx(eased, rel=1e-5)
+    model.num_timesteps = 100
+    assert model.losses(batch, online=True)["bc"].item() == pytest.approx(hand.item(), rel=1e-5)
 
 
 def test_sum_tree_samples_in_proportion_to_priority():

@@ -110,6 +110,8 @@ class CoL(DemoOffPolicyAlgorithm):
     :param random_warmup: act uniformly at random for the first ``learning_starts`` steps (SB3's warm-up)
     :param q_filter: online, the BC loss keeps only the expert rows where the critic rates the
         expert's action above the actor's, Q(s, a) > Q(s, π(s)) (Nair et al. 2018's Q-filter)
+    :param q_filter_warmup: environment steps after pre-training over which the filtered rows'
+        BC weight falls linearly from 1 to 0 (0: the filter acts at once)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CoLPolicy}
@@ -153,6 +155,7 @@ class CoL(DemoOffPolicyAlgorithm):
         per_expert_bonus: float = 0.0,
         random_warmup: bool = False,
         q_filter: bool = False,
+        q_filter_warmup: int = 0,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -203,7 +206,7 @@ class CoL(DemoOffPolicyAlgorithm):
         self.per_alpha, self.per_beta0, self.per_eps = per_alpha, per_beta0, per_eps
         self.per_expert_bonus = per_expert_bonus
         self.random_warmup = random_warmup
-        self.q_filter = q_filter
+        self.q_filter, self.q_filter_warmup = q_filter, q_filter_warmup
         self.pretrained_updates = 0  # pre-training updates done (a resumed run does not redo them)
         self._init_memories()
         self._demonstrations = demonstrations
@@ -301,6 +304,10 @@ class CoL(DemoOffPolicyAlgorithm):
                     # Imitate the expert only where the critic rates its action above the actor's.
                     keep = (qs[0][rows].detach() > q_pi[rows].detach()).to(sq.dtype)
                     out["q_filter_kept"] = keep.mean()
+                    # A critic fresh from pre-training has seen only expert actions: ease the filter in.
+                    rest = 1.0 - self.num_timesteps / self.q_filter_warmup if self.q_filter_warmup else 0.0
+                    if rest > 0:
+                        keep = keep + (1.0 - keep) * rest
                     sq = sq * keep
                 out["bc"] = sq.mean()
             else:
