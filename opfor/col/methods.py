@@ -73,6 +73,15 @@ DEVIATIONS: dict[str, Any] = {
     # then 192, 220, 239, 230, 232, 247 at 5k-30k; seed 102 164, then 210, 245, 216, 228, 233, 251.
     "n_critics": 2,
     "online_actor_lr": 1e-4,
+    # With all of the above the curves flattened at 215-240 (reported seeds 4-6, 200k steps): most
+    # landings scored 280-310 but a few per evaluation crashed (-200 to -400), flying off the side or
+    # diving in, as the demonstrator sometimes does; the BC loss kept pulling towards those actions.
+    # Nair et al.'s Q-filter (imitate only where Q(s, a_expert) > Q(s, pi(s))), eased in over 20k
+    # steps (at once, the critic fresh from pre-training filtered half the rows: seed 101 fell from
+    # 217 to -15 at 10k): tuning seed 101 pre-trained 217, then 216, 244, 262, 270 ... 257 at 60k;
+    # seed 102 155, then 213, 243, 264, 281, 268, 266, 255, 255 at 5k-40k (50 episodes per point).
+    "q_filter": True,
+    "q_filter_warmup": 20_000,
 }
 
 METHODS: dict[str, Method] = {
