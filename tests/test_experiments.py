@@ -307,9 +307,23 @@ def test_compare_refuses_kept_runs_of_other_settings(tmp_path, arena_file):
     }
     path = write_yaml(tmp_path / "compare.yaml", data)
     compare(path, tmp_path / "cmp", reps=50)
+    result = tmp_path / "cmp" / "runs" / "fsm" / "seed-0" / "result.json"
+    kept = json.loads(result.read_text())
+    # A run kept by an older opfor, before the arena gained a setting: still the same run.
+    del kept["settings"]["arena"]["rewards"]["wall_hit"]
+    result.write_text(json.dumps(kept))
+    lines: list[str] = []
+    compare(path, tmp_path / "cmp", reps=50, log=lines.append)
+    assert lines[0].startswith("0 runs to do, 1 kept")
+    # ... unless that setting is now set to something else than its default.
+    data["settings"] = {"arena": {"rewards": {"wall_hit": -3.0}}}
+    write_yaml(path, data)
+    with pytest.raises(OpforError, match=r"arena.rewards.wall_hit: not set -> -3.0"):
+        compare(path, tmp_path / "cmp", reps=50)
+    del data["settings"]
     data["test"]["episodes"] = 2
     write_yaml(path, data)
-    with pytest.raises(OpforError, match="made with other settings"):
+    with pytest.raises(OpforError, match=r"made with other settings.*test:"):
         compare(path, tmp_path / "cmp", reps=50)
 
 

@@ -20,6 +20,7 @@ retention rate per method, P(method > behavior), and ``OUT/boxplot.png`` (Figure
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -55,14 +56,62 @@ def run_dir(out: Path, method: Method, seed: int) -> Path:
     return out / "runs" / method.slug / f"seed-{seed}"
 
 
-def settings_key(config: CompareConfig, method: Method, seed: int) -> str:
-    """A hash of everything a run depends on; a kept result with another key is refused."""
+def run_settings(config: CompareConfig, method: Method, seed: int) -> dict[str, Any]:
+    """Everything a run depends on, as plain values (the behavior file by its sha256)."""
     from opfor.typedconfig import to_plain
 
     s = config.settings(method, seed=seed)
     plain = {name: to_plain(getattr(s, name)) for name in method.stages}
+    behavior = hashlib.sha256(Path(config.behavior).read_bytes()).hexdigest()
+    return plain | {"kind": method.kind, "behavior": behavior, "test": repr(config.test)}
+
+
+def settings_key(config: CompareConfig, method: Method, seed: int) -> str:
+    """A short hash of :func:`run_settings`, for the tables and for runs kept before settings were stored."""
+    from opfor.typedconfig import to_plain
+
+    # The form of the first releases (the behavior's whole text), so their kept runs still match.
+    s = config.settings(method, seed=seed)
+    plain = {name: to_plain(getattr(s, name)) for name in method.stages}
     plain |= {"kind": method.kind, "behavior": Path(config.behavior).read_text(), "test": repr(config.test)}
     return hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def settings_changes(kept: dict[str, Any], now: dict[str, Any], prefix: str = "") -> list[str]:
+    """The settings whose value differs between a kept run and now, as ``key: kept -> now``.
+
+    A setting the kept run does not name is one that opfor gained since; it counts as a change
+    only when it is set to something else than its default (the default keeps the old behavior).
+    """
+    from opfor.experiments.settings import field_at
+
+    changes = []
+    for key in sorted(set(kept) | set(now)):
+        dotted = f"{prefix}{key}"
+        if key not in now:
+            continue  # a setting opfor no longer has cannot change what the run did
+        if key not in kept:
+            found = field_at(dotted)
+            default = dataclasses.MISSING if found is None else _default(found[1])
+            if default is dataclasses.MISSING or _plain(default) != now[key]:
+                changes.append(f"{dotted}: not set -> {now[key]!r}")
+        elif isinstance(kept[key], dict) and isinstance(now[key], dict):
+            changes += settings_changes(kept[key], now[key], f"{dotted}.")
+        elif kept[key] != now[key]:
+            changes.append(f"{dotted}: {kept[key]!r} -> {now[key]!r}")
+    return changes
+
+
+def _default(f: dataclasses.Field) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    return f.default_factory() if f.default_factory is not dataclasses.MISSING else dataclasses.MISSING
+
+
+def _plain(value: Any) -> Any:
+    from opfor.typedconfig import to_plain
+
+    return json.loads(json.dumps(to_plain(value), default=str))
 
 
 def _units(config: CompareConfig) -> list[tuple[int, int, Method]]:
@@ -92,10 +141,17 @@ def compare(
         key = settings_key(config, m, seed)
         if (d / RESULT).is_file():
             kept = json.loads((d / RESULT).read_text())
-            if kept.get("settings_key") != key:
+            if "settings" in kept:
+                now = json.loads(json.dumps(run_settings(config, m, seed), default=str))
+                changes = settings_changes(kept["settings"], now)
+            else:
+                legacy = kept.get("settings_key") == key
+                changes = [] if legacy else ["(a run kept before its settings were stored)"]
+            if changes:
+                shown = "; ".join(changes[:3]) + (f" and {len(changes) - 3} more" if len(changes) > 3 else "")
                 raise OpforError(
                     f"{d / RESULT}: this run was made with other settings than {config.path} now gives "
-                    f"method '{m.name}'",
+                    f"method '{m.name}': {shown}",
                     hint="use another --out, or delete that run's directory to redo it",
                 )
             continue
@@ -159,6 +215,7 @@ def _run_unit(config: CompareConfig, out: Path, k: int, seed: int, method: Metho
         return f"failed: {message}"
     (d / ERROR).unlink(missing_ok=True)
     record |= {"seed": seed, "run": k, "settings_key": key, "started": started, "finished": time.time()}
+    record["settings"] = run_settings(config, method, seed)
     write_json_atomic(d / RESULT, record)
     means = ", ".join(f"{mode} {s['summary']['mean']:.2f}" for mode, s in record["scores"].items())
     log(f"{method.name}, seed {seed}: test {means} ({record['seconds']['total']:.0f} s)")
