@@ -79,7 +79,8 @@ DEVIATIONS: dict[str, Any] = {
     # Nair et al.'s Q-filter (imitate only where Q(s, a_expert) > Q(s, pi(s))), eased in over 20k
     # steps (at once, the critic fresh from pre-training filtered half the rows: seed 101 fell from
     # 217 to -15 at 10k): tuning seed 101 pre-trained 217, then 216, 244, 262, 270 ... 257 at 60k;
-    # seed 102 155, then 213, 243, 264, 281, 268, 266, 255, 255 at 5k-40k (50 episodes per point).
+    # seed 102 155, then 213, 243, 264, 281, 268, 266, 255, 255, 254, 263, 257, 270 at 5k-60k (50
+    # evaluation episodes per point).
     "q_filter": True,
     "q_filter_warmup": 20_000,
 }
