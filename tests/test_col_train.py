@@ -156,16 +156,16 @@ def test_demonstrations_that_do_not_fit_get_one_line(tmp_path, capsys):
         assert not (tmp_path / "run").exists()
 
 
-def _fake_run(folder, method: str, seed: int, returns: list[float], every: int = 1000):
+def _fake_run(folder, method: str, seed: int, returns: list[float], seconds_per_point: float = 10.0):
     """A run directory as ``opfor col train`` leaves it, with the given evaluation curve."""
     folder.mkdir(parents=True)
     meta = {"kind": "opfor-col-run", "task": "lunar-dense", "method": method, "seed": seed}
     write_json(folder / "run.json", {**meta, "pretrained_updates": 10 if method == "col" else 0})
     rows = [
         {
-            "steps": k * every,
+            "steps": k * 1000,
             "updates": 0,
-            "seconds": 10.0 * (k + 1),
+            "seconds": seconds_per_point * (k + 1),
             "mean_return": r,
             "std_return": 0.0,
             "min_return": r,
@@ -195,6 +195,12 @@ def test_compare_cuts_at_a_budget_or_a_wall_time_and_pairs_each_method_with_col(
     assert cut["ddpg"]["paired"]["diffs"] == [50 - 150, 0 - 120]
     wall = {g["method"]: g for g in compare_runs(runs, tmp_path / "w", at_seconds=35)["groups"]}
     assert wall["col"]["final_steps"] == 2000 and wall["col"]["steps_to_250"] is None
+    # a slower method: at 35 s it has its 1000-step point, CoL its 2000-step one
+    slow = [
+        _fake_run(tmp_path / f"rlpd-{s}", "rlpd", s, [-50, 240, 300], seconds_per_point=15.0) for s in (0, 1)
+    ]
+    both = {g["method"]: g for g in compare_runs(runs[:2] + slow, tmp_path / "w2", at_seconds=35)["groups"]}
+    assert both["rlpd"]["final_steps"] == 1000 and both["rlpd"]["paired"]["diffs"] == [240 - 200, 240 - 210]
     assert main(["col", "compare", *map(str, runs), "--out", str(tmp_path / "c"), "--at", "-1"]) == 1
     assert "must not be negative" in capsys.readouterr().err
     assert main(["col", "compare", *map(str, runs), "--out", str(tmp_path / "c"), "--at-seconds", "5"]) == 1

@@ -11,7 +11,7 @@ evaluation episodes) at the method's last step, with a 95% t-interval over the s
 
 ``at_steps`` cuts every run after its last point at or before that many environment steps (the
 same budget for runs of different lengths); ``at_seconds`` after its last point at or before that
-wall time (the equal-wall-time comparison).
+wall time (the equal-wall-time comparison: the paired difference then takes each run's last point).
 """
 
 from __future__ import annotations
@@ -107,15 +107,21 @@ def cut(run: RunCurve, at_steps: int | None = None, at_seconds: float | None = N
     return replace(run, steps=run.steps[:n], returns=run.returns[:n], seconds=run.seconds[:n])
 
 
-def paired_against(group: Group, reference: Group) -> dict[str, Any] | None:
-    """The group's final return minus the reference's at the same step, per shared seed, with a t-interval."""
+def paired_against(group: Group, reference: Group, by_wall: bool = False) -> dict[str, Any] | None:
+    """The group's final return minus the reference's, per shared seed, with a t-interval.
+
+    At the same step, or with ``by_wall`` the two runs' last points (both cut at one wall time).
+    """
     ref = {r.seed: r for r in reference.runs}
     diffs = []
     for run in group.runs:
         other = ref.get(run.seed)
-        if other is None or other.steps[-1] < run.steps[-1]:
+        if other is None:
             continue
-        diffs.append(float(run.returns[-1] - np.interp(run.steps[-1], other.steps, other.returns)))
+        if by_wall:
+            diffs.append(float(run.returns[-1] - other.returns[-1]))
+        elif other.steps[-1] >= run.steps[-1]:
+            diffs.append(float(run.returns[-1] - np.interp(run.steps[-1], other.steps, other.returns)))
     if not diffs:
         return None
     d = np.array(diffs)
@@ -258,7 +264,7 @@ def compare_runs(
     for g, row in zip(ordered, rows, strict=True):
         reference = groups.get((g.task, "col"))
         if reference is not None and g.method != "col":
-            row["paired"] = paired_against(g, reference)
+            row["paired"] = paired_against(g, reference, by_wall=at_seconds is not None)
     folder = Path(out)
     folder.mkdir(parents=True, exist_ok=True)
     plot(ordered, folder / "curves.png")
