@@ -118,15 +118,15 @@ def _add_fields(parser: argparse.ArgumentParser, cls: type, title: str, skip: tu
 
 def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
     """``--dagger ROUNDS`` and ``--dagger-*`` for the other DaggerConfig fields (opfor.dagger)."""
-    from opfor.dagger import ACTION_MODES, KEEP, DaggerConfig
+    from opfor.dagger import ACTION_MODES, KEEP, LABELS, DaggerConfig
 
     group = parser.add_argument_group("DAgger (label the policy's own trajectories with the behavior)")
     hints = typing.get_type_hints(DaggerConfig)
     for f in dataclasses.fields(DaggerConfig):
         flag = "--dagger" if f.name == "rounds" else "--dagger-" + f.name.replace("_", "-")
         doc = f"{f.metadata['doc']} (default {f.default})"
-        if f.name in ("actions", "keep"):
-            choices = ACTION_MODES if f.name == "actions" else KEEP
+        choices = {"actions": ACTION_MODES, "keep": KEEP, "labels": LABELS}.get(f.name)
+        if choices:
             group.add_argument(flag, dest=f"dagger_{f.name}", default=f.default, choices=choices, help=doc)
         else:
             group.add_argument(

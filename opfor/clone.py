@@ -254,11 +254,24 @@ def epoch_batches(
             )
         return
     rows = np.sort(train_rows)
-    first = source.first[rows]
-    starts = np.flatnonzero(np.r_[True, first[1:] != first[:-1]])
-    lengths = np.diff(np.r_[starts, len(rows)])
-    phase = np.repeat(rng.integers(0, sequence_steps, size=len(starts)), lengths)
-    runs = source.runs(rows, sequence_steps, phase)
+    # A row listed k times (a weighted DAgger round) is labelled in k runs: the copies are layers
+    # of distinct rows, each grouped into runs of its own.
+    copy = np.arange(len(rows)) - np.searchsorted(rows, rows)
+    layers = []
+    for k in range(int(copy.max(initial=-1)) + 1):
+        layer = rows[copy == k]
+        first = source.first[layer]
+        starts = np.flatnonzero(np.r_[True, first[1:] != first[:-1]])
+        lengths = np.diff(np.r_[starts, len(layer)])
+        phase = np.repeat(rng.integers(0, sequence_steps, size=len(starts)), lengths)
+        layers.append(source.runs(layer, sequence_steps, phase))
+    runs = (
+        layers[0]
+        if len(layers) == 1
+        else StepRuns(
+            *(np.concatenate(c) for c in zip(*((r.idx, r.valid, r.label) for r in layers), strict=True))
+        )
+    )
     context = source.frames - 1
     order = rng.permutation(len(runs))
     per_batch = max(1, batch_size // sequence_steps)
@@ -389,11 +402,14 @@ def clone(
     progress: bool = True,
     on_epoch: EpochHook | None = None,
     init: OpforPolicy | None = None,
+    repeats: np.ndarray | None = None,
     threads: int | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
 
-    ``init`` starts from that policy's weights instead of fresh ones (a DAgger refit).
+    ``init`` starts from that policy's weights instead of fresh ones (a DAgger refit);
+    ``repeats`` (one count per train episode, in ``dataset.train_episodes`` order) trains on each
+    episode's steps that many times an epoch (a DAgger refit weighting its rounds; default once).
     ``threads``: torch's CPU threads (default one, see :mod:`opfor.threads`; 0: every core).
     """
     use_torch_threads(threads)
@@ -418,7 +434,8 @@ def clone(
         net.load_state_dict(init.state_dict())
     optimizer = torch.optim.Adam(net.parameters(), lr=cfg.lr, eps=1e-5, fused=True)
     source = WindowSource(dataset, policy_cfg.frames, cfg.gamma)
-    train_rows = source.rows(dataset.train_episodes)
+    train_episodes = dataset.train_episodes if repeats is None else np.repeat(dataset.train_episodes, repeats)
+    train_rows = source.rows(train_episodes)
     test_rows = source.rows(dataset.test_episodes)
     sequence = policy_cfg.kind == "gpt2"
     per_epoch = _batches_per_epoch(source, train_rows, sequence, cfg)
@@ -537,7 +554,8 @@ def _batches_per_epoch(source: WindowSource, train_rows: np.ndarray, sequence: b
         return math.ceil(len(train_rows) / cfg.batch_size)
     # Runs per epoch: about steps / sequence_steps, plus one per episode for its tail.
     k = cfg.sequence_steps
-    episodes = int(np.sum(np.r_[True, source.first[train_rows][1:] != source.first[train_rows][:-1]]))
+    first = source.first[train_rows]
+    episodes = int(np.sum(np.r_[True, (first[1:] != first[:-1]) | (np.diff(train_rows) != 1)]))
     return math.ceil((len(train_rows) / k + episodes) / max(1, cfg.batch_size // k))
 
 

@@ -45,6 +45,7 @@ import numpy as np
 
 from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed
 from opfor.behavior import BUILDERS, Behavior
+from opfor.behavior.fsm import StateMachine
 from opfor.data import Dataset, load_dataset
 from opfor.data.store import (
     META,
@@ -60,6 +61,7 @@ from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
+LABELS = ("shadow", "owed")
 KEEP = ("best", "last")
 WORK = "dagger"
 STATE = "state.json"
@@ -81,10 +83,19 @@ class DaggerConfig:
     )
     episodes: int = field(50, "episodes the policy plays (and the behavior labels) each round", min=1)
     epochs: int = field(2, "epochs of each refit on the aggregated dataset, from the previous weights", min=1)
+    lr: float = field(0.0, "peak learning rate of the refits (0: the clone's --lr)", min=0.0)
+    weight: int = field(
+        1, "each step of a round is trained on this many times per refit epoch (the recording's once)", min=1
+    )
     actions: str = field(
         "both",
         "how the policy acts in the rounds: argmax (its most probable action), sampled, or both "
         "(alternate episodes), so the states of either way of acting are labelled",
+    )
+    labels: str = field(
+        "shadow",
+        "shadow: each step is labelled with the behavior's action as it runs beside the trajectory; "
+        "owed: a state machine's on_enter action stays the label until the policy takes it",
     )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
@@ -132,6 +143,7 @@ def collect_round(
     beta: float,
     first_episode: int,
     actions: str = "both",
+    labels: str = "shadow",
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -141,11 +153,19 @@ def collect_round(
     Every visited step is labelled with what the behavior, shadowing the trajectory on the same
     percepts, would do there (``actions``) and the state it is in (``label``); the observation,
     reward, events and ends are those of the step actually taken.
+
+    ``labels="owed"`` (state machines): where the behavior's action is its state's on_enter
+    action (the reload on entering ``advance``) and the step taken is another, the behavior owes
+    it and labels the next step with it again, until it is taken or the state changes. The plain
+    shadow has done its reload in its own mind and labels the next step ``forward``: a policy
+    that fell out of step with the machine (late out of a turn) learns to start forward without
+    the reload, the authored habit broken by its own labels.
     """
     from opfor.policies import PolicyAgent
     from opfor.retention.check import shadow_of
 
     shadow = shadow_of(behavior)
+    owed = labels == "owed"
     agents = {
         mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
         for mode in ("argmax", "sampled")
@@ -169,6 +189,10 @@ def collect_round(
             own = agent.act(obs, percepts)
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
+            if owed and executed != label_action:
+                state = shadow.states[shadow.state]
+                if label_action == state.on_enter != state.action:
+                    shadow.owe_entry_action()
             next_obs, reward, terminated, truncated, _ = env.step(executed)
             for name, value in (
                 ("obs", obs),
@@ -237,6 +261,13 @@ def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_epi
     return info
 
 
+def round_repeats(dataset: Dataset, weight: int) -> np.ndarray:
+    """Per train episode, the times a refit epoch trains on it: ``weight`` in a round, else 1."""
+    in_round = np.array([bool(e.get("dagger_round")) for e in dataset.meta["shards"]])
+    shard_of = np.array([dataset.episodes[k].shard for k in dataset.train_episodes], dtype=np.int64)
+    return np.where(in_round[shard_of], weight, 1)
+
+
 def remove_unlisted_rounds(path: Path) -> None:
     """Delete round shards a killed run wrote but never listed in ``meta.json``."""
     listed = {s["name"] for s in read_meta(path)["shards"]}
@@ -298,7 +329,12 @@ def dagger_clone(
     from opfor.policies import PolicyConfig, load_run
 
     dagger = dagger or DaggerConfig()
-    for flag, value, allowed in (("actions", dagger.actions, ACTION_MODES), ("keep", dagger.keep, KEEP)):
+    checked = (
+        ("actions", dagger.actions, ACTION_MODES),
+        ("keep", dagger.keep, KEEP),
+        ("labels", dagger.labels, LABELS),
+    )
+    for flag, value, allowed in checked:
         if value not in allowed:
             raise OpforError(
                 f"--dagger-{flag} must be one of {', '.join(allowed)}, got '{value}'"
@@ -313,6 +349,12 @@ def dagger_clone(
     ds = load_dataset(dataset)
     path = ds.path
     behavior = recorded_behavior(ds)
+    if dagger.labels == "owed" and not isinstance(behavior, StateMachine):
+        raise OpforError(
+            f"--dagger-labels owed needs a state machine (its on_enter actions); {path} was recorded "
+            f"with a {behavior.kind}",
+            hint="use --dagger-labels shadow",
+        )
     arena = arena or ds.arena
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
     work = out / WORK
@@ -332,7 +374,9 @@ def dagger_clone(
         if (target / "run.json").exists():
             run = load_run(target)
         else:
-            cfg = config if fit == 0 else dataclasses.replace(config, epochs=dagger.epochs)
+            cfg = config
+            if fit > 0:
+                cfg = dataclasses.replace(config, epochs=dagger.epochs, lr=dagger.lr or config.lr)
             run = clone(
                 path,
                 target,
@@ -342,6 +386,7 @@ def dagger_clone(
                 resume=(target / "checkpoint.pt").exists(),
                 progress=progress,
                 init=prev.policy if prev is not None else None,
+                repeats=round_repeats(ds, dagger.weight) if fit > 0 else None,
                 threads=threads,
             )
         if len(state["fits"]) <= fit:
@@ -354,7 +399,15 @@ def dagger_clone(
             r = len(read_meta(path).get("dagger", {}).get("rounds", [])) + 1
             beta = dagger.beta ** (fit + 1)
             data = collect_round(
-                run, behavior, arena, dagger.episodes, dagger.seed + r, beta, ds.num_episodes, dagger.actions
+                run,
+                behavior,
+                arena,
+                dagger.episodes,
+                dagger.seed + r,
+                beta,
+                ds.num_episodes,
+                dagger.actions,
+                dagger.labels,
             )
             info = add_round(
                 path,
@@ -367,6 +420,7 @@ def dagger_clone(
                     "beta": beta,
                     "seed": dagger.seed + r,
                     "actions": dagger.actions,
+                    "labels": dagger.labels,
                     "agreement_in_round": data.agreement,
                     "returns": return_stats(data.returns),
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),

@@ -172,3 +172,55 @@ def test_an_earlier_fit_with_higher_agreement_is_the_run_and_refinement_can_read
     # refinement's BC finds the aggregate the run names
     plan = make_plan(load_run(out), tmp_path / "r", with_overrides(RefineConfig(), {"bc.strength": 0.5}))
     assert plan.dataset.sha256 == record["sha256"]
+
+
+def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
+    from opfor.clone import WindowSource, epoch_batches
+    from opfor.dagger import add_round, collect_round, recorded_behavior, round_repeats
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    data = collect_round(
+        load_run(sparse.clone), recorded_behavior(before), ARENA, 2, 5, 0.0, before.num_episodes
+    )
+    add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
+    ds = load_dataset(path)
+    repeats = round_repeats(ds, 3)
+    in_round = ds.train_episodes >= before.num_episodes
+    assert in_round.sum() == 2 and (repeats[in_round] == 3).all() and (repeats[~in_round] == 1).all()
+    source = WindowSource(ds, 4, 0.99)
+    rows = source.rows(np.repeat(ds.train_episodes, repeats))
+    expected = np.bincount(rows, minlength=ds.num_steps)
+    assert expected.max() == 3
+    # Both ways of batching (windows; gpt2's runs of consecutive steps) label each copy once.
+    for sequence in (False, True):
+        batches = epoch_batches(source, rows, sequence, 256, np.random.default_rng(0), sequence_steps=16)
+        seen = np.concatenate([b.rows[b.mask.numpy()] for b in batches])
+        np.testing.assert_array_equal(np.bincount(seen, minlength=ds.num_steps), expected)
+
+
+def test_owed_labels_repeat_an_untaken_reload_until_the_policy_takes_it(sparse):
+    from opfor.arena.killbox import RELOAD
+    from opfor.dagger import collect_round, recorded_behavior
+    from opfor.evaluate import rollout
+    from opfor.policies import PolicyAgent
+
+    ds = load_dataset(sparse.dataset)
+    behavior, run = recorded_behavior(ds), load_run(sparse.clone)
+    rounds = {
+        labels: collect_round(run, behavior, ARENA, 3, 77, 0.0, 0, actions="argmax", labels=labels)
+        for labels in ("shadow", "owed")
+    }
+    executed = []
+    rollout(PolicyAgent(run, deterministic=True), ARENA, 3, 77, on_step=lambda e, o, a, r: executed.append(a))
+    executed = np.array(executed)
+    shadow, owed = rounds["shadow"].columns, rounds["owed"].columns
+    np.testing.assert_array_equal(shadow["obs"], owed["obs"])  # the labels do not steer the policy
+    differ = np.flatnonzero(shadow["actions"] != owed["actions"])
+    assert len(differ) > 0  # the clone skips reloads the machine makes on entering advance
+    first = np.array([e[1] for e in rounds["owed"].episodes])
+    for t in differ:
+        # Owed: the step before was labelled reload, in the same state, and the policy did not reload.
+        assert t not in first and owed["actions"][t] == RELOAD
+        assert owed["actions"][t - 1] == RELOAD and executed[t - 1] != RELOAD
+        assert owed["label"][t] == owed["label"][t - 1]

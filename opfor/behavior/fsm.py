@@ -121,6 +121,10 @@ class StateMachine(Behavior):
             return action
         return self._actions[self.state]
 
+    def owe_entry_action(self) -> None:
+        """Give the current state's on_enter action again at the next decision (DAgger labels)."""
+        self._pending = self.states[self.state].on_enter
+
     @property
     def label_index(self) -> int:
         """Index of the current state."""
