@@ -95,7 +95,8 @@ class DaggerConfig:
     labels: str = field(
         "shadow",
         "shadow: each step is labelled with the behavior's action as it runs beside the trajectory; "
-        "owed: a state machine's on_enter action stays the label until the policy takes it",
+        "owed: after a step that leaves a state machine's state (neither its action nor its on_enter "
+        "action) the on_enter action is the label until the policy takes it",
     )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
@@ -154,12 +155,14 @@ def collect_round(
     percepts, would do there (``actions``) and the state it is in (``label``); the observation,
     reward, events and ends are those of the step actually taken.
 
-    ``labels="owed"`` (state machines): where the behavior's action is its state's on_enter
-    action (the reload on entering ``advance``) and the step taken is another, the behavior owes
-    it and labels the next step with it again, until it is taken or the state changes. The plain
-    shadow has done its reload in its own mind and labels the next step ``forward``: a policy
-    that fell out of step with the machine (late out of a turn) learns to start forward without
-    the reload, the authored habit broken by its own labels.
+    ``labels="owed"`` (state machines): a step taken in a state with an on_enter action that is
+    neither that action nor the state's own (turning or backing while the machine is in
+    ``advance``) leaves the state's activity, so going back to it is an entry again: the next
+    step is labelled with the on_enter action (the reload), until it is taken or the state
+    changes. The plain shadow did its reload in its own mind when it entered and labels every
+    later step ``forward``: a policy that fell out of step with the machine (late out of a turn,
+    a stray step back) learns to start forward without the reload, the authored habit broken by
+    its own labels.
     """
     from opfor.policies import PolicyAgent
     from opfor.retention.check import shadow_of
@@ -189,9 +192,9 @@ def collect_round(
             own = agent.act(obs, percepts)
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
-            if owed and executed != label_action:
+            if owed:
                 state = shadow.states[shadow.state]
-                if label_action == state.on_enter != state.action:
+                if state.on_enter is not None and executed not in (state.on_enter, state.action):
                     shadow.owe_entry_action()
             next_obs, reward, terminated, truncated, _ = env.step(executed)
             for name, value in (

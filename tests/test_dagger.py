@@ -199,7 +199,7 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
         np.testing.assert_array_equal(np.bincount(seen, minlength=ds.num_steps), expected)
 
 
-def test_owed_labels_repeat_an_untaken_reload_until_the_policy_takes_it(sparse):
+def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(sparse):
     from opfor.arena.killbox import RELOAD
     from opfor.dagger import collect_round, recorded_behavior
     from opfor.evaluate import rollout
@@ -219,8 +219,11 @@ def test_owed_labels_repeat_an_untaken_reload_until_the_policy_takes_it(sparse):
     differ = np.flatnonzero(shadow["actions"] != owed["actions"])
     assert len(differ) > 0  # the clone skips reloads the machine makes on entering advance
     first = np.array([e[1] for e in rounds["owed"].episodes])
+    states = behavior.states
     for t in differ:
-        # Owed: the step before was labelled reload, in the same state, and the policy did not reload.
-        assert t not in first and owed["actions"][t] == RELOAD
-        assert owed["actions"][t - 1] == RELOAD and executed[t - 1] != RELOAD
-        assert owed["label"][t] == owed["label"][t - 1]
+        # Owed: the step before, in the same state (advance), the policy did neither reload nor
+        # that state's forward; the plain shadow says forward.
+        state = states[owed["label"][t]]
+        assert t not in first and owed["label"][t] == owed["label"][t - 1]
+        assert owed["actions"][t] == state.on_enter == RELOAD and shadow["actions"][t] == state.action
+        assert executed[t - 1] not in (state.on_enter, state.action)
