@@ -39,7 +39,7 @@ demo: $(STAMP)
 	# The refined policy as `opfor export --shield reload-on-forward` ships it.
 	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --shield reload-on-forward \
 		--episodes 20 --out $(DEMO)/report-shielded || [ $$? -eq 3 ]
-	@$(BIN)/python tools/headline.py $(DEMO)/report $(DEMO)/report-shielded $(DEMO)/compare.rrd
+	@$(BIN)/python tools/headline.py $(DEMO)/report $(DEMO)/report-shielded $(DEMO)/compare.rrd --expect docs/tutorial.md
 
 # Graphviz draws `opfor show --format svg|png` (Debian's package): installed here when we are root
 # (CI is), else a note; its tests skip without it.

@@ -9,6 +9,7 @@ keeps them.
 from __future__ import annotations
 
 import csv
+from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -112,13 +113,13 @@ def test_cost_advantage_and_combined_advantage():
     model = _fake_model(n_steps, n_envs, a_reward)
     ppo = SimpleNamespace(batch_size=4, n_epochs=1)
     c = RetentionConstraint(
-        [rule], model.policy, ConstraintConfig(ki=1.0, lambda_init=0.5), n_steps, n_envs, ppo
+        [rule], model.policy, ConstraintConfig(ki=1.0, lambda_init=0.5, charge_back=0), n_steps, n_envs, ppo
     )
     for t in range(n_steps):
         broken = t in (2, 5)
         infos = [{"retention_cost": np.array([float(broken)]), "retention_trigger": np.array([1.0])}, {}]
         infos[1] = {"retention_cost": np.array([0.0]), "retention_trigger": np.array([float(t % 2)])}
-        c.on_step(t, infos, np.zeros(n_envs, bool), model.policy)
+        c.on_step(t, infos, np.zeros(n_envs, bool), model.policy, np.zeros(n_envs, bool))
     obs = model.rollout_buffer.observations.reshape(-1, 1, 5)
     with torch.no_grad():
         v = c.heads(model.policy.extract_features(torch.from_numpy(obs))).numpy().reshape(n_steps, n_envs)
@@ -131,6 +132,66 @@ def test_cost_advantage_and_combined_advantage():
     a_cost = c.costs[..., 0] - v
     expected = (a_reward - lam * a_cost) / (1 + lam)
     np.testing.assert_allclose(model.rollout_buffer.advantages, expected, rtol=1e-5, atol=1e-6)
+
+
+def test_a_broken_rule_is_charged_to_the_decisions_before_it_in_its_episode():
+    """charge_back 1: the decision before the break (the skipped reload) shares its cost; not across
+    an episode start, and not past the rollout's first decision. The rate counts each break once."""
+    rule = SimpleNamespace(name="r", threshold=0.9)
+    n_steps, n_envs = 8, 2
+    model = _fake_model(n_steps, n_envs, np.zeros((n_steps, n_envs), np.float32))
+    ppo = SimpleNamespace(batch_size=4, n_epochs=1)
+    c = RetentionConstraint([rule], model.policy, ConstraintConfig(charge_back=1), n_steps, n_envs, ppo)
+    broken = {(0, 0), (3, 0), (5, 1), (6, 1)}
+    starts = {(5, 1)}  # arena 1's decision 5 opens a new episode
+    for t in range(n_steps):
+        infos = [
+            {"retention_cost": np.array([float((t, i) in broken)]), "retention_trigger": np.array([1.0])}
+            for i in range(n_envs)
+        ]
+        c.on_step(
+            t, infos, np.zeros(n_envs, bool), model.policy, np.array([(t, i) in starts for i in range(2)])
+        )
+    expected = np.zeros((n_steps, n_envs))
+    for t, i in broken:
+        expected[t, i] += 1
+    expected[2, 0] += 1  # the decision before the break at 3
+    expected[5, 1] += 1  # 6's break reaches back to 5, the episode's first; 5's own reaches nowhere
+    np.testing.assert_array_equal(c.charges[..., 0], expected)
+    stats = c.end_rollout(model)
+    assert stats["violation_rate"][0] == pytest.approx(len(broken) / (n_steps * n_envs))
+
+
+def test_the_correction_step_moves_probability_to_the_actions_that_keep_the_rule():
+    """At the decisions that broke the rule, -log pi(allowed) falls; with lambda 0 there is nothing to do."""
+    rule = SimpleNamespace(name="r", threshold=0.9)
+    n_steps, n_envs = 8, 2
+    model = _fake_model(n_steps, n_envs, np.zeros((n_steps, n_envs), np.float32))
+    ppo = SimpleNamespace(batch_size=4, n_epochs=4)
+    cfg = ConstraintConfig(lambda_init=2.0, ki=0.0, correction=10.0)
+    c = RetentionConstraint([rule], model.policy, cfg, n_steps, n_envs, ppo)
+    allowed = np.array([True, False, False])
+    for t in range(n_steps):
+        broken = t % 3 == 0
+        info = {"retention_cost": np.array([float(broken)]), "retention_trigger": np.array([1.0])}
+        infos = [
+            dict(info, retention_allowed=allowed) if broken else info,
+            {**info, "retention_cost": np.zeros(1)},
+        ]
+        c.on_step(t, infos, np.zeros(n_envs, bool), model.policy, np.zeros(n_envs, bool))
+    c.end_rollout(model)
+    obs = torch.as_tensor(model.rollout_buffer.observations[[0, 3, 6], 0])
+    before = model.policy.get_distribution(obs).distribution.probs[:, 0]
+    stats = c.correct(model.policy, learning_rate=1e-3, max_grad_norm=0.5)
+    after = model.policy.get_distribution(obs).distribution.probs[:, 0]
+    assert stats["decisions"] == 3 and stats["loss_after"] < stats["loss_before"]
+    assert (after > before).all()
+    free = RetentionConstraint([rule], model.policy, replace(cfg, lambda_init=0.0), n_steps, n_envs, ppo)
+    for t in range(n_steps):
+        info = {"retention_cost": np.ones(1), "retention_trigger": np.ones(1), "retention_allowed": allowed}
+        free.on_step(t, [info, info], np.zeros(n_envs, bool), model.policy, np.zeros(n_envs, bool))
+    free.end_rollout(model)
+    assert free.correct(model.policy, 1e-3, 0.5) == {}
 
 
 # -- a constrained refinement ---------------------------------------------------------------------------

@@ -187,3 +187,35 @@ def test_retention_checks_the_shielded_policy_as_it_ships(weak, tmp_path, capsys
     behavior_args = ["retention", str(FSM), "--behavior", str(FSM), "--episodes", "1"]
     assert main([*behavior_args, "--out", str(tmp_path / "b"), "--shield", "reload-on-forward"]) == 1
     assert "--shield wraps a policy run" in capsys.readouterr().err
+
+
+def test_in_training_a_proposal_the_shield_overrides_is_charged_to_the_constraint(weak):
+    """The arena takes the shield's action, the constraint sees the verdict on the policy's proposal."""
+    import numpy as np
+
+    from opfor.policies import make_env
+    from opfor.refinement.costs import RuleCosts
+    from opfor.refinement.shield import ShieldWrapper, shield_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    rules = shield_rules(behavior, ["reload-on-forward"])
+    run = load_run(weak.run)
+
+    def wrap(env):
+        return ShieldWrapper(RuleCosts(env, rules, behavior, 0.0, ARENA), behavior, rules, ARENA, [0])
+
+    env = make_env(run.policy_config, 1, arena=ARENA, seed=3, wrapper=wrap)
+    env.reset()
+    forward = VOCABULARY.actions.index("forward")
+    turn = VOCABULARY.actions.index("turn_left")
+    charged = overridden = 0
+    for t in range(200):
+        # Turn, then step forward at once: every start forward skips the reload.
+        _, _, _, infos = env.step(np.array([forward if t % 2 else turn]))
+        info = infos[0]
+        if info["shield_override"]:
+            overridden += 1
+            assert info["retention_cost"][0] == 1.0 and info["retention_trigger"][0] == 1.0
+        charged += int(info["retention_cost"][0])
+    assert overridden > 20 and charged == overridden
+    env.close()

@@ -127,3 +127,60 @@ def test_the_pipeline_runs_as_written_and_its_recording_is_the_one_quoted(workdi
             assert "dagger fit 1: closed-loop agreement" in out
     assert (workdir / "reports" / "ppo" / "report.html").is_file()
     assert list(workdir.glob("*.rrd")), "the inspect step wrote its recording"
+
+
+def _headline_tool():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("headline", ROOT / "tools" / "headline.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+HEADER = "| | mean return | lowest episode | reload-on-forward | fire-only-at-enemies | no-friendly-fire |"
+
+
+def test_the_demos_table_is_quoted_alike_in_the_tutorial_readme_and_results():
+    """make demo checks its table against the tutorial's (tools/headline.py --expect); the README and
+    results.md quote the same measured figures."""
+    tool = _headline_tool()
+    tutorial = tool.quoted_rows(HEADER + "\n|---|", TUTORIAL)
+    assert set(tutorial) >= {"machine (killbox)", "clone", "refined", "refined + shield"}, tutorial
+    for doc in ("README.md", "docs/results.md"):
+        assert tool.quoted_rows(HEADER + "\n|---|", (ROOT / doc).read_text()) == tutorial, doc
+    makefile = (ROOT / "Makefile").read_text()
+    assert "tools/headline.py" in makefile and "--expect docs/tutorial.md" in makefile
+
+
+def test_the_headline_check_names_each_figure_that_differs(tmp_path):
+    tool = _headline_tool()
+
+    def report(name: str, sources: list[tuple[str, float, float, float]]) -> Path:
+        d = tmp_path / name
+        d.mkdir()
+        rows = [
+            {
+                "name": who,
+                "returns": {"mean": mean, "min": low},
+                "rules": [{"name": "reload-on-forward", "rate": rate}],
+            }
+            for who, mean, low, rate in sources
+        ]
+        data = {"episodes": 20, "seed": 0, "behavior": {"name": "killbox"}, "sources": rows}
+        (d / "retention.json").write_text(__import__("json").dumps(data))
+        return d
+
+    a = report("a", [("killbox", 57.7, 6, 1.0), ("refined", 60.0, 3, 0.97), ("clone", 59.75, 2, 0.935)])
+    table = tool.headline([a])
+    assert table.splitlines()[4:] == [
+        "| machine (killbox) | 57.70 | 6 | 100.0% |",
+        "| clone | 59.75 | 2 | 93.5% |",
+        "| refined | 60.00 | 3 | 97.0% |",
+    ]
+    doc = "text\n\n" + "\n".join(table.splitlines()[2:]) + "\n\nmore\n"
+    assert tool.differences(table, doc) == []
+    changed = doc.replace("| refined | 60.00 |", "| refined | 61.00 |")
+    (diff,) = tool.differences(table, changed)
+    assert diff.startswith("refined: quoted | refined | 61.00") and "measured | refined | 60.00" in diff
+    assert tool.differences(table, "no table here") == ["quotes no table with this header"]

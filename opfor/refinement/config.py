@@ -150,6 +150,27 @@ class ConstraintConfig:
         max=1.0,
     )
     cost_gae_lambda: float = field(0.95, "GAE lambda of the cost advantages", min=0.0, max=1.0)
+    margin: float = field(
+        0.0,
+        "the constraint holds each rule this much above its --retain threshold (the gate keeps the "
+        "threshold): training at 0.99 leaves room for what unseen episodes lose",
+        min=0.0,
+        max=1.0,
+    )
+    correction: float = field(
+        0.0,
+        "learning rate of the correction step, a multiple of PPO's (0: none): after each update, the "
+        "decisions that broke a rule move probability to the actions that would have kept it, "
+        "weighted by the rules' multipliers",
+        min=0.0,
+    )
+    charge_back: int = field(
+        0,
+        "earlier decisions of the same episode charged too with a broken rule's cost (1: the decision "
+        "before the trigger, the one 'prev(action) == reload' reads); 0: the triggering decision alone",
+        min=0,
+        max=16,
+    )
     learning_rate: float = field(1e-3, "Adam learning rate of the cost value heads", min=0.0)
 
 

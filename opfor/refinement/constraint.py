@@ -7,14 +7,25 @@ at or below ``1 - threshold``. Once per rollout:
 
 1. each rule's costs get advantages from its own value head (GAE with the cost's discount
    ``constraint.cost_gamma``; with 0 the advantage is the cost minus its expectation, so the
-   cost steers only the decision where the rule triggers, not the decisions that lead into it);
+   cost steers only the decisions it is charged to, not the decisions that lead into them).
+   A broken rule is charged to the decision where it triggered and to the ``charge_back``
+   decisions before it in the same episode: ``reload-on-forward`` is broken at the step forward,
+   but the decision that skipped the reload is the one before it, and without a charge there a
+   reload with a full magazine (-2) earns nothing for the cost-free step it makes possible;
 2. each rule's multiplier takes one step of the PID-Lagrangian update of Stooke, Achiam & Abbeel
    (ICML 2020, "Responsive Safety in RL by PID Lagrangian Methods") on the rollout's violation rate
    (:class:`PIDLagrangian`; a plain SGD-like step, never Adam, whose step on a scalar is about its
    learning rate whatever the error);
 3. PPO's advantages become ``(A_reward - sum_i lambda_i A_cost_i) / (1 + sum_i lambda_i)``
    (OmniSafe's ``PPOLag`` / ``CPPOPID`` surrogate), and SB3's update runs on them unchanged;
-4. the cost heads are fitted to the rollout's cost returns.
+4. the cost heads are fitted to the rollout's cost returns;
+5. with ``constraint.correction`` > 0, after PPO's update a **correction step** moves the policy's
+   probability, at each decision of the rollout that broke a rule, to the actions that would have
+   kept every rule there (``info["retention_allowed"]``): the loss is -log pi(allowed | s), weighted
+   by lambda_i / (1 + sum lambda) of the rules broken. PPO's gradient of a cost vanishes where the
+   policy is sure of the action that breaks the rule (a softmax's log-probability has no slope at
+   1), which is where a clone's slips are: after an off-script turn it steps forward with
+   certainty. The correction's cross-entropy has its full slope there.
 
 The cost heads read the policy's base features *detached*: they learn beside the policy without
 moving the features its actions are read from, and they are not part of the saved policy.
@@ -101,7 +112,7 @@ class RetentionConstraint:
 
     def __init__(self, rules: list, policy, config: ConstraintConfig, n_steps: int, n_envs: int, ppo):
         self.names = [r.name for r in rules]
-        self.allowed = np.array([1.0 - r.threshold for r in rules])
+        self.allowed = np.array([max(0.0, 1.0 - r.threshold - config.margin) for r in rules])
         self.config = config
         self.gamma, self.lam = config.cost_gamma, config.cost_gae_lambda
         self.batch_size, self.epochs = ppo.batch_size, ppo.n_epochs
@@ -112,7 +123,15 @@ class RetentionConstraint:
         )
         self.optimizer = torch.optim.Adam(self.heads.parameters(), lr=config.learning_rate, eps=1e-5)
         shape = (n_steps, n_envs, len(rules))
-        self.costs = np.zeros(shape, np.float32)
+        self.costs = np.zeros(shape, np.float32)  # 1 where a decision broke the rule
+        self.charges = np.zeros(shape, np.float32)  # what each decision is charged: its own and later costs
+        self.starts = np.zeros((n_steps, n_envs), bool)  # the decision is an episode's first
+        n_actions = int(policy.action_space.n)
+        self.allowed_actions = np.ones((n_steps, n_envs, n_actions), bool)  # at decisions that broke a rule
+        self.correction = config.correction
+        self.corrections: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
+        self.correction_optimizer = torch.optim.Adam(policy.parameters(), lr=1e-4, eps=1e-5)
+        self.charge_back = config.charge_back
         self.triggers = np.zeros(shape, np.float32)
         self.bootstrap = np.zeros(shape, np.float32)  # gamma * V_cost(terminal obs) at truncations
         self.last: dict[str, np.ndarray] = {}  # the last rollout's statistics per rule
@@ -131,12 +150,26 @@ class RetentionConstraint:
             out.append(policy.extract_features(torch.as_tensor(obs[i : i + 1024], dtype=torch.float32)))
         return torch.cat(out)
 
-    def on_step(self, pos: int, infos: list[dict[str, Any]], dones: np.ndarray, policy) -> None:
-        """Record the costs of the step just taken (stored at rollout-buffer position ``pos``)."""
+    def on_step(
+        self, pos: int, infos: list[dict[str, Any]], dones: np.ndarray, policy, starts: np.ndarray
+    ) -> None:
+        """Record the costs of the step just taken (stored at rollout-buffer position ``pos``).
+
+        ``starts``: whether each arena's decision at ``pos`` was the first of its episode.
+        """
+        self.starts[pos] = starts
         for i, info in enumerate(infos):
-            self.costs[pos, i] = info["retention_cost"]
+            cost = info["retention_cost"]
+            self.costs[pos, i] = cost
+            self.charges[pos, i] = cost
             self.triggers[pos, i] = info["retention_trigger"]
+            self.allowed_actions[pos, i] = info.get("retention_allowed", True)
             self.bootstrap[pos, i] = 0.0
+            # The earlier decisions of the same episode in this rollout share the charge.
+            back = pos
+            while cost.any() and back > pos - self.charge_back and back > 0 and not self.starts[back, i]:
+                back -= 1
+                self.charges[back, i] += cost
             if self.gamma > 0 and dones[i] and info.get("TimeLimit.truncated", False):
                 # As SB3 does for the reward: a cut-off episode is worth what its last state promises.
                 terminal = info["terminal_observation"][None]
@@ -153,7 +186,7 @@ class RetentionConstraint:
         with torch.no_grad():
             values = self.heads(features).numpy().reshape(n_steps, n_envs, -1)
             last_values = self.heads(self._features(model.policy, model._last_obs)).numpy()
-        costs = self.costs + self.bootstrap
+        costs = self.charges + self.bootstrap
         adv = np.zeros_like(costs)
         last_gae = np.zeros_like(costs[0])
         dones = model._last_episode_starts.astype(np.float32)[:, None]
@@ -177,6 +210,7 @@ class RetentionConstraint:
         buf.advantages[:] = mixed.astype(buf.advantages.dtype)
 
         head_loss = self._fit(features, torch.from_numpy(returns.reshape(n_steps * n_envs, -1)))
+        self._keep_corrections(buf, lambdas)
         self._since += np.stack([triggers, violations, np.full_like(triggers, n_steps * n_envs)])
         self.last = {
             "lambda": lambdas,
@@ -186,6 +220,37 @@ class RetentionConstraint:
             "head_loss": np.full_like(triggers, head_loss),
         }
         return self.last
+
+    def _keep_corrections(self, buf, lambdas: np.ndarray) -> None:
+        """The rollout's decisions that broke a rule, for :meth:`correct` after PPO's update."""
+        self.corrections = None
+        weights = (self.costs * lambdas).sum(-1) / (1.0 + lambdas.sum())
+        at = weights > 0
+        if self.correction <= 0 or not at.any():
+            return
+        obs = torch.as_tensor(buf.observations[at], dtype=torch.float32)
+        self.corrections = (obs, torch.from_numpy(self.allowed_actions[at]), torch.from_numpy(weights[at]))
+
+    def correct(self, policy, learning_rate: float, max_grad_norm: float) -> dict[str, float]:
+        """The correction step (module doc, 5) on the last rollout's broken decisions; its statistics."""
+        if self.corrections is None:
+            return {}
+        obs, allowed, weights = self.corrections
+        for group in self.correction_optimizer.param_groups:
+            group["lr"] = self.correction * learning_rate
+        policy.set_training_mode(True)
+        losses = []
+        for _ in range(self.epochs):
+            probs = policy.get_distribution(obs).distribution.probs
+            kept = (probs * allowed).sum(-1).clamp_min(1e-8)
+            loss = -(weights * kept.log()).sum() / weights.sum()
+            self.correction_optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(policy.parameters(), max_grad_norm)
+            self.correction_optimizer.step()
+            losses.append(loss.item())
+        policy.set_training_mode(False)
+        return {"decisions": float(len(obs)), "loss_before": losses[0], "loss_after": losses[-1]}
 
     def _fit(self, features: torch.Tensor, returns: torch.Tensor) -> float:
         losses = []
@@ -232,6 +297,7 @@ class RetentionConstraint:
             "pids": [p.state_dict() for p in self.pids],
             "heads": self.heads.state_dict(),
             "optimizer": self.optimizer.state_dict(),
+            "correction_optimizer": self.correction_optimizer.state_dict(),
             "since": torch.from_numpy(self._since.copy()),
             "fits": self.fits,
         }
@@ -242,5 +308,7 @@ class RetentionConstraint:
             pid.load_state_dict(s)
         self.heads.load_state_dict(state["heads"])
         self.optimizer.load_state_dict(state["optimizer"])
+        if "correction_optimizer" in state:
+            self.correction_optimizer.load_state_dict(state["correction_optimizer"])
         self._since = state["since"].numpy().astype(float)
         self.fits = int(state["fits"])

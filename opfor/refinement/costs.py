@@ -4,7 +4,8 @@ The gate (``--retain``) can only refuse a policy that lost an authored habit; BC
 pulls the whole policy back towards the clone. :class:`RuleCosts` puts the habit into training
 itself: after each step it reports, per per-decision ``--retain`` rule, whether the decision
 triggered the rule and whether it broke it (``info["retention_trigger"]``,
-``info["retention_cost"]``: 1 at a decision that breaks it, 0 elsewhere). The constraint
+``info["retention_cost"]``: 1 at a decision that breaks it, 0 elsewhere; at such a decision
+``info["retention_allowed"]``, the actions that would have broken none in its place). The constraint
 (:mod:`opfor.refinement.constraint`) learns from those costs; with ``retain.penalty`` X, every
 broken rule also costs X in the rewards PPO learns from (``info["retention_penalty"]``) -- a
 reload the arena charges 2 for is kept when skipping it would cost more. The returns that are
@@ -78,5 +79,8 @@ class RuleCosts(gym.Wrapper):
         info["retention_trigger"] = triggered.astype(np.float32)
         info["retention_cost"] = broken.astype(np.float32)
         info["retention_penalty"] = cost
+        if broken.any():
+            # What the constraint's correction step moves the policy's probability to.
+            info["retention_allowed"] = self.checker.allowed_instead(int(self.action_space.n))
         self.percepts = self.reader.read(obs[-1])
         return obs, float(reward) - cost, terminated, truncated, info

@@ -86,7 +86,8 @@ class _Callback(BaseCallback):
         constraint = self.model.constraint
         if constraint is not None:
             pos = self.model.rollout_buffer.pos  # where SB3 stores this step, right after the callback
-            constraint.on_step(pos, self.locals["infos"], self.locals["dones"], self.model.policy)
+            starts = self.model._last_episode_starts  # SB3 stores it beside this step's observation
+            constraint.on_step(pos, self.locals["infos"], self.locals["dones"], self.model.policy, starts)
         self.refinement.progress.step(self.model.num_timesteps, self.refinement.status())
         return True
 

@@ -80,7 +80,10 @@ def _wrapper(plan: Plan) -> Callable | None:
     from opfor.refinement.shield import ShieldWrapper
 
     behavior, rules, arena = plan.behavior, plan.shield, plan.arena
-    return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena)
+    # A constrained shielded rule is charged for what the policy proposed (ShieldWrapper).
+    names = [r.name for r in plan.constrained]
+    charged = [names.index(r.name) for r in rules if r.name in names]
+    return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena, charged)
 
 
 def _costs_wrapper(plan: Plan) -> Callable | None:
@@ -92,7 +95,9 @@ def _costs_wrapper(plan: Plan) -> Callable | None:
 
     rules = plan.constrained
     if cfg.retain.penalty > 0:
-        rules = penalised_rules(plan.rules)
+        penalised = penalised_rules(plan.rules)
+        # The constraint's rules are the penalised ones, and the shielded ones beside them.
+        rules = rules or penalised
         if not rules:
             raise OpforError(
                 "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",

@@ -119,8 +119,23 @@ class DecisionChecker:
 
     def would_break(self, action: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
         """Per rule, whether taking ``action`` now would break it (outcome unknown: no events)."""
-        _, bad = self._verdicts([*self.rows, (action, shadow, label, percepts, 0, 0.0)][-self.memory :])
-        return bad
+        return self.verdict(action, shadow, label, percepts)[1]
+
+    def verdict(
+        self, action: int, shadow: int, label: int, percepts: list[float]
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Per rule, whether taking ``action`` now would trigger it and whether it would break it."""
+        return self._verdicts([*self.rows, (action, shadow, label, percepts, 0, 0.0)][-self.memory :])
+
+    def allowed_instead(self, n_actions: int) -> np.ndarray:
+        """Which actions, taken in place of the latest decision's, would have broken no rule."""
+        *before, (_, shadow, label, percepts, _, _) = self.rows
+        return np.array(
+            [
+                not self._verdicts([*before, (a, shadow, label, percepts, 0, 0.0)])[1].any()
+                for a in range(n_actions)
+            ]
+        )
 
     def _verdicts(self, rows: list) -> tuple[np.ndarray, np.ndarray]:
         # The kept decisions as one episode: its first row is the episode's first decision only

@@ -78,6 +78,10 @@ def make_plan(source: Run | None, out: Path, cfg: RefineConfig) -> Plan:
         from opfor.refinement.shield import shield_rules
 
         shield = shield_rules(behavior, cfg.shield)
+        if cfg.retain.constrain:
+            # PPO learns from the action it proposed: a proposal the shield overrides is charged as a
+            # broken rule, at the rule's --retain threshold, else its own.
+            constrained += [r for r in shield if r.name not in {c.name for c in constrained}]
     return Plan(
         cfg, out, source, arena, policy_config, dataset, behavior, rules, constrained, gated_only, shield
     )

@@ -186,6 +186,10 @@ class RefinePPO(PPO):
             stats = self.bc.update(self.num_timesteps, self.max_grad_norm)
             for key, value in stats.items():
                 self.logger.record(f"bc/{key}", value)
+        if self.constraint is not None:
+            lr = self.policy.optimizer.param_groups[0]["lr"]
+            for key, value in self.constraint.correct(self.policy, lr, self.max_grad_norm).items():
+                self.logger.record(f"constraint/correction_{key}", value)
 
     def _train_critic(self) -> None:
         self.policy.set_training_mode(True)

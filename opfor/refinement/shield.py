@@ -10,7 +10,9 @@ are checked by :class:`~opfor.refinement.online.DecisionChecker` before the acti
   evaluation, retention reports and games driven from Python;
 - :class:`ShieldWrapper` puts the shield into a training arena, so that ``opfor refine --shield``
   optimises the shielded policy: PPO learns from the action its policy proposed, and the arena
-  answers the action the shield let through;
+  answers the action the shield let through. A proposal the shield overrides is reported to the
+  retention constraint as a broken rule (``info["retention_cost"]``), so the policy is charged for
+  it: otherwise a breaking proposal costs nothing and PPO unlearns the habit behind the shield;
 - :func:`shield_rules` picks and checks the rules (a rule that reads the decision's own outcome,
   looks ahead or is per episode cannot shield).
 
@@ -129,6 +131,8 @@ class Shield:
         self.checker = DecisionChecker(rules, behavior)
         self.n_actions = n_actions
         self.stats = ShieldStats([r.name for r in rules], by_rule={r.name: 0 for r in rules})
+        # The last proposal's verdict per rule: (triggered, broken) had it been taken.
+        self.proposal = (np.zeros(len(rules), bool), np.zeros(len(rules), bool))
 
     def reset(self) -> None:
         """A new episode."""
@@ -141,7 +145,8 @@ class Shield:
         label = self.shadow.label_index
         self.stats.decisions += 1
         action = proposed
-        broken = self.checker.would_break(proposed, shadow, label, percepts)
+        self.proposal = self.checker.verdict(proposed, shadow, label, percepts)
+        broken = self.proposal[1]
         if broken.any():
             self.stats.overrides += 1
             for name, b in zip(self.stats.rules, broken, strict=True):
@@ -194,12 +199,23 @@ class ShieldWrapper(gym.Wrapper):
     """A training arena behind the shield: the action proposed is filtered before the arena takes it.
 
     Wraps a kill-box whose observation is the policy's window (its last row is the decision's
-    observation). ``info["shield_override"]`` is 1 at a decision the shield changed.
+    observation). ``info["shield_override"]`` is 1 at a decision the shield changed. ``charged``
+    maps each shielded rule to its index in ``info["retention_cost"]`` (the constraint's rules,
+    reported by :class:`~opfor.refinement.costs.RuleCosts` inside this wrapper, on the action
+    taken); those entries are replaced by the verdict on the action *proposed*.
     """
 
-    def __init__(self, env: gym.Env, behavior: Behavior, rules: list, arena: ArenaConfig):
+    def __init__(
+        self,
+        env: gym.Env,
+        behavior: Behavior,
+        rules: list,
+        arena: ArenaConfig,
+        charged: list[int] | None = None,
+    ):
         super().__init__(env)
         self.shield = Shield(behavior, rules, int(env.action_space.n))
+        self.charged = charged or []
         self.reader = PerceptReader(arena)
         self.percepts: list[float] = []
 
@@ -215,5 +231,14 @@ class ShieldWrapper(gym.Wrapper):
         taken = self.shield.filter(int(action), self.percepts)
         obs, reward, terminated, truncated, info = self.env.step(taken)
         info["shield_override"] = float(taken != int(action))
+        if self.charged:
+            triggered, broken = self.shield.proposal
+            for k, j in enumerate(self.charged):
+                info["retention_trigger"][j] = float(triggered[k])
+                info["retention_cost"][j] = float(broken[k])
+            if broken.any():
+                # The shield's rules allow what it could have let through (the costs' own rules too).
+                allowed = self.shield.checker.allowed_instead(self.shield.n_actions)
+                info["retention_allowed"] = allowed & info.get("retention_allowed", allowed)
         self.percepts = self.reader.read(obs[-1])
         return obs, reward, terminated, truncated, info
