@@ -208,14 +208,21 @@ def test_in_training_a_proposal_the_shield_overrides_is_charged_to_the_constrain
     env.reset()
     forward = VOCABULARY.actions.index("forward")
     turn = VOCABULARY.actions.index("turn_left")
+    shield = env.envs[0]
     charged = overridden = 0
-    for t in range(200):
-        # Turn, then step forward at once: every start forward skips the reload.
-        _, _, _, infos = env.step(np.array([forward if t % 2 else turn]))
+    taken = []
+    for t in range(300):
+        # Turn, then step forward twice: every start forward skips the reload.
+        _, _, _, infos = env.step(np.array([forward if t % 3 else turn]))
         info = infos[0]
+        taken.append(shield.shield.checker.rows[-1][0] if shield.shield.checker.rows else None)
         if info["shield_override"]:
             overridden += 1
             assert info["retention_cost"][0] == 1.0 and info["retention_trigger"][0] == 1.0
+            assert info["retention_allowed"].sum() == 1  # the correction's target: what was let through
         charged += int(info["retention_cost"][0])
-    assert overridden > 20 and charged == overridden
+    assert 50 < overridden <= 200 and charged == overridden
+    # Without the policy's probabilities the stand-in makes the next step forward keep the rule
+    # (a reload), so the shield does not hold the arena in a loop of stand-ins (a noop was first).
+    assert VOCABULARY.actions.index("noop") not in taken
     env.close()

@@ -5,7 +5,8 @@ pulls the whole policy back towards the clone. :class:`RuleCosts` puts the habit
 itself: after each step it reports, per per-decision ``--retain`` rule, whether the decision
 triggered the rule and whether it broke it (``info["retention_trigger"]``,
 ``info["retention_cost"]``: 1 at a decision that breaks it, 0 elsewhere; at such a decision
-``info["retention_allowed"]``, the actions that would have broken none in its place). The constraint
+``info["retention_allowed"]``, the actions the correction step moves it to: the behavior's when it
+breaks none in its place, else all that do). The constraint
 (:mod:`opfor.refinement.constraint`) learns from those costs; with ``retain.penalty`` X, every
 broken rule also costs X in the rewards PPO learns from (``info["retention_penalty"]``) -- a
 reload the arena charges 2 for is kept when skipping it would cost more. The returns that are
@@ -41,6 +42,17 @@ def penalised_rules(rules: list) -> list:
                 "or keep the rule in --retain without --retain-penalty",
             )
     return step_rules
+
+
+def correction_target(allowed: np.ndarray, behavior_action: int) -> np.ndarray:
+    """The actions a decision that broke a rule is corrected towards: the behavior's, when it keeps
+    every rule there, else every action that does (an arbitrary one of those, say a dry fire, can
+    be worse than the break: the behavior's is the authored answer)."""
+    if allowed[behavior_action]:
+        target = np.zeros_like(allowed)
+        target[behavior_action] = True
+        return target
+    return allowed
 
 
 class RuleCosts(gym.Wrapper):
@@ -80,7 +92,9 @@ class RuleCosts(gym.Wrapper):
         info["retention_cost"] = broken.astype(np.float32)
         info["retention_penalty"] = cost
         if broken.any():
-            # What the constraint's correction step moves the policy's probability to.
-            info["retention_allowed"] = self.checker.allowed_instead(int(self.action_space.n))
+            # Where the constraint's correction step moves the policy's probability to.
+            info["retention_allowed"] = correction_target(
+                self.checker.allowed_instead(int(self.action_space.n)), shadow_action
+            )
         self.percepts = self.reader.read(obs[-1])
         return obs, float(reward) - cost, terminated, truncated, info

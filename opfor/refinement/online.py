@@ -127,6 +127,17 @@ class DecisionChecker:
         """Per rule, whether taking ``action`` now would trigger it and whether it would break it."""
         return self._verdicts([*self.rows, (action, shadow, label, percepts, 0, 0.0)][-self.memory :])
 
+    def would_break_after(
+        self, first: int, action: int, shadow: int, label: int, percepts: list[float]
+    ) -> np.ndarray:
+        """Per rule, whether ``action`` would break it at the next decision if ``first`` were taken now."""
+        rows = [
+            *self.rows,
+            (first, shadow, label, percepts, 0, 0.0),
+            (action, shadow, label, percepts, 0, 0.0),
+        ]
+        return self._verdicts(rows[-self.memory :])[1]
+
     def allowed_instead(self, n_actions: int) -> np.ndarray:
         """Which actions, taken in place of the latest decision's, would have broken no rule."""
         *before, (_, shadow, label, percepts, _, _) = self.rows

@@ -156,7 +156,7 @@ class Shield:
                 order = (
                     np.argsort(-preference, kind="stable")
                     if preference is not None
-                    else range(self.n_actions)
+                    else self._enabling_order(proposed, shadow, label, percepts)
                 )
                 ok = [
                     int(a)
@@ -169,6 +169,16 @@ class Shield:
                     self.stats.unavoidable += 1
         self.checker.record(action, shadow, label, percepts, 0, 0.0)
         return action
+
+    def _enabling_order(self, proposed: int, shadow: int, label: int, percepts: list[float]) -> list[int]:
+        """Without the policy's probabilities (training): first the actions after which the proposal
+        keeps every rule (a reload, before a step forward), so that the shield does not hold the arena
+        in a loop of stand-ins the policy keeps proposing past (action 0 first would: a noop)."""
+        enables = [
+            not self.checker.would_break_after(a, proposed, shadow, label, percepts).any()
+            for a in range(self.n_actions)
+        ]
+        return sorted(range(self.n_actions), key=lambda a: not enables[a])
 
 
 class ShieldedAgent:
@@ -237,8 +247,7 @@ class ShieldWrapper(gym.Wrapper):
                 info["retention_trigger"][j] = float(triggered[k])
                 info["retention_cost"][j] = float(broken[k])
             if broken.any():
-                # The shield's rules allow what it could have let through (the costs' own rules too).
-                allowed = self.shield.checker.allowed_instead(self.shield.n_actions)
-                info["retention_allowed"] = allowed & info.get("retention_allowed", allowed)
+                # The correction moves the proposal to what the shield let through.
+                info["retention_allowed"] = np.eye(self.shield.n_actions, dtype=bool)[taken]
         self.percepts = self.reader.read(obs[-1])
         return obs, reward, terminated, truncated, info
