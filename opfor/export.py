@@ -12,6 +12,12 @@ window rule:
 
 The file's metadata (``opfor.*`` keys) records frames, obs_dim, the action names and the rule.
 
+An ``mlp-fs`` policy with a frame encoder (``frame_features``) also gets ``NAME.step.onnx``: inputs
+``observation`` ``(batch, obs_dim)`` and ``past`` ``(batch, frames - 1, frame_features)``, the codes
+of the window's older frames (oldest first; before the episode's first observation, the code of
+a zero observation); outputs ``action``, ``probs``, ``value`` and ``code``, the new frame's code
+(its ``opfor.frame_code`` key gives the width). Each frame is encoded once, when it arrives.
+
 A ``gpt2`` policy also gets ``NAME.step.onnx`` beside ``NAME.onnx`` (named by the ``opfor.step``
 key): the same decision from the new observation and the agent's KV cache instead of its window
 (:class:`SteppingPolicy`), which :mod:`opfor.runtime` uses so that a frame costs one new position
@@ -59,6 +65,29 @@ class ActingPolicy(nn.Module):
         return probs.argmax(dim=-1), probs, value
 
 
+def _decision(policy: OpforPolicy, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    latent_pi, latent_vf = policy.mlp_extractor(features)
+    probs = torch.softmax(policy.action_net(latent_pi), dim=-1)
+    return probs.argmax(dim=-1), probs, policy.value_net(latent_vf).squeeze(-1)
+
+
+class FrameCodePolicy(nn.Module):
+    """An ``mlp-fs`` policy with a frame encoder (``frame_features``), one frame at a time: the new
+    observation and the codes of the window's ``frames - 1`` older frames in; the decision and the
+    new frame's code (for the runtime to keep) out."""
+
+    def __init__(self, policy: OpforPolicy):
+        super().__init__()
+        self.policy = policy
+
+    def forward(self, observation: torch.Tensor, past: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        """Greedy action, probabilities, value, and the code of ``observation``."""
+        base = self.policy.features_extractor
+        code = base.encoder(observation)
+        features = base.net(torch.cat([past, code[:, None]], dim=1))
+        return (*_decision(self.policy, features), code)
+
+
 class SteppingPolicy(nn.Module):
     """A ``gpt2`` policy's decision from the new observation and its KV cache (``forward_step``)."""
 
@@ -70,10 +99,7 @@ class SteppingPolicy(nn.Module):
         """Greedy action, probabilities, value, and each layer's key, value and mask moved on by one step."""
         layers = [tuple(cache[i : i + 3]) for i in range(0, len(cache), 3)]
         features, moved = self.policy.features_extractor.forward_step(observation, layers)
-        latent_pi, latent_vf = self.policy.mlp_extractor(features)
-        probs = torch.softmax(self.policy.action_net(latent_pi), dim=-1)
-        value = self.policy.value_net(latent_vf).squeeze(-1)
-        return (probs.argmax(dim=-1), probs, value, *(t for layer in moved for t in layer))
+        return (*_decision(self.policy, features), *(t for layer in moved for t in layer))
 
 
 def cache_layout(policy: OpforPolicy) -> list[dict[str, int]]:
@@ -145,9 +171,17 @@ def export_onnx(run: Run | str | Path, path: str | Path, shield=None) -> Path:
         module = ActingPolicy(run.policy).eval()
         inputs = {"window": torch.zeros(2, frames, obs_dim)}
         outputs = ["action", "probs", "value"]
-        if hasattr(run.policy.features_extractor, "forward_step"):
-            step = path.with_name(f"{path.stem}.step.onnx")
+        base = run.policy.features_extractor
+        step = path.with_name(f"{path.stem}.step.onnx")
+        if hasattr(base, "forward_step"):
             _export_step(run, step, meta)
+            meta["opfor.step"] = step.name
+        elif getattr(base, "encoder", None) is not None and frames > 1:
+            width = base.encoder[0].out_features
+            step_inputs = {"observation": torch.zeros(2, obs_dim), "past": torch.zeros(2, frames - 1, width)}
+            step_meta = {**meta, "opfor.frame_code": json.dumps({"features": width})}
+            outs = ["action", "probs", "value", "code"]
+            _write(FrameCodePolicy(run.policy).eval(), step_inputs, outs, batch, step_meta, step)
             meta["opfor.step"] = step.name
     else:
         from opfor.refinement.shield_graph import ShieldedActingPolicy

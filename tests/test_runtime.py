@@ -24,6 +24,8 @@ ROOT = Path(__file__).resolve().parents[1]
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 TINY = {"hidden": 32, "head_hidden": 32, "embed": 32, "transformer_layers": 2, "heads": 2}
 FRAMES = {"mlp": 1, "mlp-fs": 6, "gpt2": 6}
+# Beside the three kinds: mlp-fs with a frame encoder (each frame coded once, the codes kept per agent).
+VARIANTS = {kind: {"kind": kind} for kind in KINDS} | {"mlp-fs-enc": {"kind": "mlp-fs", "frame_features": 8}}
 # One xdist worker builds the runs and their exports (the slow part) for every test here.
 pytestmark = pytest.mark.xdist_group("runtime")
 
@@ -46,11 +48,11 @@ def exported(dataset, tmp_path_factory):
     """One briefly trained run per kind and its ONNX export."""
     out = tmp_path_factory.mktemp("runs")
     runs = {}
-    for kind in KINDS:
+    for kind, config in VARIANTS.items():
         run = clone(
             dataset,
             out / kind,
-            PolicyConfig(kind=kind, frames=FRAMES[kind], **TINY),
+            PolicyConfig(frames=FRAMES[config["kind"]], **config, **TINY),
             CloneConfig(epochs=1, batch_size=256, eval_steps=500),
             progress=False,
         )
@@ -82,18 +84,27 @@ def test_ring_windows_equal_stacked_windows():
 
 @pytest.mark.parametrize(
     "kind,options",
-    [(kind, {}) for kind in KINDS] + [("mlp-fs", {"int8": True}), ("gpt2", {"cached": False})],
+    [(kind, {}) for kind in VARIANTS]
+    + [
+        ("mlp-fs", {"factored": False}),
+        ("mlp-fs", {"int8": True}),
+        ("gpt2", {"cached": False}),
+        ("mlp-fs-enc", {"cached": False}),
+    ],
 )
 def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, kind, options):
     """Every episode of the dataset is one agent of the runtime, fed its recorded observations step
     by step; at each of 10,000 states onnxruntime picks the action torch picks on the window
     gathered from the recorded rows: gpt2 from its KV cache (the step graph) and from its window,
-    mlp-fs in int8 after the float graph's second look at the close calls."""
+    mlp-fs from its factored first layer (the default), from the whole window graph, and in int8
+    after the float graph's second look at the close calls, mlp-fs with a frame encoder from its
+    kept codes and from its window."""
     run, path = exported[kind]
     source = WindowSource(dataset, run.frames, 0.99)
     refs = dataset.episodes
     runtime = PolicyRuntime(path, max_agents=len(refs), **options)
-    assert runtime.cached == (kind == "gpt2" and not options)
+    assert runtime.cached == (kind in ("gpt2", "mlp-fs-enc") and not options)
+    assert runtime.factored == (kind == "mlp-fs" and not options)
     ids = np.array([runtime.add() for _ in refs])
     got, want, rows = [], [], []
     for t in range(max(r.length for r in refs)):
@@ -109,6 +120,59 @@ def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, ki
             windows = torch.from_numpy(source.windows(rows[i : i + 2000]))
             want.append(run.policy.logits_and_values(windows)[0].argmax(-1).numpy())
     np.testing.assert_array_equal(got, np.concatenate(want))
+    assert runtime.full_frames == 0
+
+
+def test_factored_first_layer_is_the_product(exported):
+    """The factored first layer (non-type values through onnxruntime, the types' share from the
+    change table) equals W1 @ window + b1 on windows of random types that change at random
+    slots, with padding before episodes that started inside the window."""
+    import onnx
+
+    from opfor.runtime.factored import TypeSums, find_first_layer
+
+    _, path = exported["mlp-fs"]
+    layer = find_first_layer(onnx.load(str(path)))
+    frames, rays, agents = FRAMES["mlp-fs"], 41, 40
+    obs_dim = 5 * rays + 2
+    sums = TypeSums(layer, agents, frames, obs_dim)
+    ring = HistoryRing(agents, frames, obs_dim)
+    rng = np.random.default_rng(0)
+    types = rng.integers(0, 4, (agents, rays))
+    ids = np.arange(agents)
+    for _ in range(3 * frames):
+        for a in np.flatnonzero(rng.random(agents) < 0.05):
+            ring.reset(a)
+            sums.reset(a)
+        change = rng.random((agents, rays)) < 0.3
+        types = np.where(change, rng.integers(0, 4, (agents, rays)), types)
+        obs = np.zeros((agents, rays, 5), np.float32)
+        obs[..., 0] = rng.random((agents, rays))
+        np.put_along_axis(obs[..., 1:], types[..., None], 1.0, axis=-1)
+        obs = np.concatenate([obs.reshape(agents, -1), rng.random((agents, 2), dtype=np.float32)], 1)
+        assert sums.write(ring, ids, obs)
+        dense, partial = sums.first_layer(ring.head, ids)
+        windows = ring.gather(ids, np.zeros((agents, frames, obs_dim), np.float32)).reshape(agents, -1)
+        want = windows.astype(np.float64) @ layer.weight.T.astype(np.float64) + layer.bias
+        cols = (np.arange(frames)[:, None] * obs_dim + sums.columns[None, :]).reshape(-1)
+        got = dense.astype(np.float64) @ layer.weight[:, cols].T.astype(np.float64) + partial
+        np.testing.assert_allclose(got, want, atol=1e-4)
+
+
+def test_factored_runtime_takes_the_whole_graph_while_a_window_holds_an_odd_row(exported, dataset):
+    """A row whose type values are not one-hot (here: halved) sends the frames whose windows hold
+    it through the whole graph, with the unfactored runtime's actions, and only those frames."""
+    _, path = exported["mlp-fs"]
+    factored = PolicyRuntime(path, max_agents=2)
+    whole = PolicyRuntime(path, max_agents=2, factored=False)
+    ids = np.array([factored.add(), factored.add()])
+    whole.add(), whole.add()
+    obs = dataset.take("obs", np.arange(40)).reshape(20, 2, -1)
+    for t in range(20):
+        frame = obs[t] * (0.5 if t == 5 else 1.0)
+        np.testing.assert_array_equal(factored.act(ids, frame), whole.act(ids, frame))
+        np.testing.assert_allclose(factored.probs, whole.probs, atol=1e-5)
+    assert factored.full_frames == FRAMES["mlp-fs"]
 
 
 @pytest.mark.parametrize("kind", ["mlp-fs", "gpt2"])

@@ -19,12 +19,26 @@ from torch import nn
 
 
 class MlpBase(BaseFeaturesExtractor):
-    """``layers`` (at least one) ReLU layers of ``hidden`` units over the flattened window (eqs. 1-2, 9)."""
+    """``layers`` (at least one) ReLU layers of ``hidden`` units over the flattened window (eqs. 1-2, 9).
 
-    def __init__(self, observation_space: spaces.Box, hidden: int = 256, layers: int = 2):
+    With ``frame_features`` > 0, each observation of the window first goes through one ReLU layer
+    of that many units, the same for every frame (:attr:`encoder`), and the layers see the
+    ``frames x frame_features`` codes instead of the raw window: a frame's code depends on that
+    frame alone, so a runtime computes it once, when the frame arrives, and keeps it for the
+    window's next ``frames - 1`` decisions (:mod:`opfor.runtime`).
+    """
+
+    def __init__(
+        self, observation_space: spaces.Box, hidden: int = 256, layers: int = 2, frame_features: int = 0
+    ):
         super().__init__(observation_space, features_dim=hidden)
-        modules: list[nn.Module] = [nn.Flatten()]
+        frames, obs_dim = observation_space.shape
+        self.encoder: nn.Module | None = None
         width = _flat_dim(observation_space)
+        if frame_features:
+            self.encoder = nn.Sequential(nn.Linear(obs_dim, frame_features), nn.ReLU())
+            width = frames * frame_features
+        modules: list[nn.Module] = [nn.Flatten()]
         for _ in range(layers):
             modules += [nn.Linear(width, hidden), nn.ReLU()]
             width = hidden
@@ -32,11 +46,13 @@ class MlpBase(BaseFeaturesExtractor):
 
     def forward(self, observations: torch.Tensor) -> torch.Tensor:
         """Features of each window."""
+        if self.encoder is not None:
+            observations = self.encoder(observations)
         return self.net(observations)
 
     def forward_sequence(self, observations: torch.Tensor) -> torch.Tensor:
         """Features with a position axis of length 1: a stacked window is one input."""
-        return self.net(observations).unsqueeze(1)
+        return self.forward(observations).unsqueeze(1)
 
 
 def attention_spans(frames: int, layers: int) -> tuple[int, ...]:

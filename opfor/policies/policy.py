@@ -38,6 +38,12 @@ class PolicyConfig:
     frames: int = field(0, "window length (frames stacked / transformer context); 0: the kind's default")
     hidden: int = field(256, "width of the MLP base's layers (mlp, mlp-fs)", min=1)
     layers: int = field(2, "ReLU layers in the MLP base (mlp, mlp-fs)", min=1)
+    frame_features: int = field(
+        0,
+        "mlp-fs: width of a ReLU layer applied to each frame alone before the window's layers "
+        "(a runtime encodes each frame once); 0: the layers see the raw window",
+        min=0,
+    )
     embed: int = field(128, "transformer embedding size (gpt2)", min=1)
     transformer_layers: int = field(4, "transformer blocks (gpt2)", min=1)
     heads: int = field(4, "attention heads (gpt2); must divide embed", min=1)
@@ -57,6 +63,8 @@ class PolicyConfig:
             raise OpforError(f"--frames must be at least 1, got {frames}")
         if self.kind == "mlp" and frames != 1:
             raise OpforError(f"policy mlp sees one observation (--frames 1); use mlp-fs for {frames} frames")
+        if self.kind == "gpt2" and self.frame_features:
+            raise OpforError("--frame-features is for the MLP kinds; gpt2 embeds each frame already")
         if self.kind == "gpt2" and self.embed % self.heads:
             raise OpforError(f"gpt2 --heads ({self.heads}) must divide --embed ({self.embed})")
         return dataclasses.replace(self, frames=frames)
@@ -82,7 +90,7 @@ class PolicyConfig:
                 "transformer_layers": self.transformer_layers,
                 "heads": self.heads,
             }
-        return MlpBase, {"hidden": self.hidden, "layers": self.layers}
+        return MlpBase, {"hidden": self.hidden, "layers": self.layers, "frame_features": self.frame_features}
 
 
 class OpforPolicy(ActorCriticPolicy):

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from opfor.errors import Diagnostic, Location, OpforError
+from opfor.runtime.factored import TypeSums, find_first_layer, tail_graph
 from opfor.runtime.ring import HistoryRing
 from opfor.threads import onnx_session
 
@@ -37,8 +38,13 @@ class PolicyRuntime:
     (zeros before its next observation, as in training); ``remove(id)`` frees the id. Agents not
     listed in a frame keep their history as it was. After ``act``, :attr:`probs` and
     :attr:`values` hold the action distributions and value estimates of that batch, row for row.
-    ``cached`` (default: whenever the export has a step graph, i.e. ``gpt2``) keeps each agent's
-    KV cache instead of its window.
+    ``cached`` (default: whenever the export has a step graph: ``gpt2``, and ``mlp-fs`` with a frame
+    encoder) keeps each agent's KV cache, or the codes of its older frames, instead of its window.
+    ``factored`` (default: whenever the window graph allows it, i.e. ``mlp-fs`` over the raw window
+    of kill-box observations) computes the first layer from the window's non-type values and its
+    rays' type changes (:mod:`opfor.runtime.factored`): the same actions, faster for ``mlp-fs``.
+    :attr:`factored` says whether it is on, :attr:`full_frames` how many frames needed the whole
+    graph (an observation not of the kill-box form in a window).
     """
 
     def __init__(
@@ -49,6 +55,7 @@ class PolicyRuntime:
         int8: bool = False,
         int8_margin: float = 0.25,
         cached: bool = True,
+        factored: bool = True,
     ):
         path = Path(path)
         if max_agents < 1:
@@ -74,11 +81,27 @@ class PolicyRuntime:
         self.checked = 0
         """How many decisions of the last ``act`` the float graph took again (``int8`` only)."""
         self._int8 = None
+        self._sums: TypeSums | None = None
+        self._codes: HistoryRing | None = None
+        self.full_frames = 0
         if self.cached:
             if int8:
-                raise ValueError("int8 is for the window graph: pass cached=False to use it with gpt2")
+                raise ValueError("int8 is for the window graph: pass cached=False to use it with this policy")
             self.session = _session(path.with_name(meta["opfor.step"]), threads)
-            layout = json.loads(self.session.get_modelmeta().custom_metadata_map["opfor.cache"])
+            step_meta = self.session.get_modelmeta().custom_metadata_map
+        if self.cached and "opfor.frame_code" in step_meta:
+            # mlp-fs with a frame encoder: each agent keeps the codes of its window's older frames,
+            # the slots before its episode holding the code of a zero observation.
+            width = json.loads(step_meta["opfor.frame_code"])["features"]
+            feeds = {
+                "observation": np.zeros((1, self.obs_dim), np.float32),
+                "past": np.zeros((1, self.frames - 1, width), np.float32),
+            }
+            padding = self.session.run(["code"], feeds)[0][0]
+            self._codes = HistoryRing(max_agents, self.frames - 1, width, fill=padding)
+            self._past = np.zeros((max_agents, self.frames - 1, width), np.float32)
+        elif self.cached:
+            layout = json.loads(step_meta["opfor.cache"])
             # Per layer: keys, values (agents, span, heads, head_dim) and which of them are real.
             self._cache = [
                 (
@@ -92,9 +115,24 @@ class PolicyRuntime:
             self.session = window_graph
             self.ring = HistoryRing(max_agents, self.frames, self.obs_dim)
             self._batch = np.zeros((max_agents, self.frames, self.obs_dim), np.float32)
+            threads_used = window_graph.get_session_options().intra_op_num_threads
             if int8:
-                threads_used = window_graph.get_session_options().intra_op_num_threads
                 self._int8 = onnx_session(_int8_first_layer(path), threads_used)
+            elif factored and self.frames > 1 and self.obs_dim > 2 and (self.obs_dim - 2) % 5 == 0:
+                # (One frame, mlp: the layer is small already; the table costs more than it saves.)
+                import onnx
+
+                model = onnx.load(str(path))
+                layer = find_first_layer(model)
+                if layer is not None and layer.weight.shape[1] == self.frames * self.obs_dim:
+                    self._sums = TypeSums(layer, max_agents, self.frames, self.obs_dim)
+                    tail = tail_graph(model, layer, self.frames, self.obs_dim)
+                    self._tail = onnx_session(tail, threads_used)
+
+    @property
+    def factored(self) -> bool:
+        """Whether the first layer is computed from the windows' type changes (``factored=True``)."""
+        return self._sums is not None
 
     @property
     def max_agents(self) -> int:
@@ -159,6 +197,15 @@ class PolicyRuntime:
         return np.minimum((cdf <= u[:, None]).sum(axis=1), len(self.action_names) - 1).astype(np.int64)
 
     def _window(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        if self._sums is not None:
+            if self._sums.write(self.ring, ids, obs):
+                dense, partial = self._sums.first_layer(self.ring.head, ids)
+                actions, self.probs, self.values = self._tail.run(None, {"dense": dense, "partial": partial})
+                return actions
+            self.full_frames += 1
+            windows = self.ring.gather(ids, self._batch)
+            actions, self.probs, self.values = self.session.run(None, {"window": windows})
+            return actions
         windows = self.ring.push(ids, obs, self._batch)
         if self._int8 is None:
             actions, self.probs, self.values = self.session.run(None, {"window": windows})
@@ -175,6 +222,12 @@ class PolicyRuntime:
         return actions
 
     def _step(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
+        if self._codes is not None:
+            past = self._codes.gather(ids, self._past)
+            feeds = {"observation": obs, "past": past}
+            actions, self.probs, self.values, code = self.session.run(None, feeds)
+            self._codes.write(ids, code)
+            return actions
         # Agents 0..n-1 in order (every agent deciding every frame) read and write their caches in
         # place; any other set is gathered and scattered back.
         first = int(ids[0])
@@ -192,12 +245,16 @@ class PolicyRuntime:
         return actions
 
     def _clear(self, agent: int) -> None:
-        if self.cached:
+        if self._codes is not None:
+            self._codes.reset(agent)
+        elif self.cached:
             for layer in self._cache:
                 for part in layer:
                     part[agent] = 0
         else:
             self.ring.reset(agent)
+            if self._sums is not None:
+                self._sums.reset(agent)
 
     def _check(self, agent: int) -> None:
         if not (0 <= agent < self.max_agents and self._active[agent]):

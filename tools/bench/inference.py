@@ -1,15 +1,19 @@
 """Many NPCs per frame: µs per frame of ``opfor.runtime`` for N agents, each kind, on one core.
 
-    python tools/bench/inference.py [--agents 1,16,64,256] [--kinds mlp,mlp-fs,gpt2] [--seconds 0.5]
+    python tools/bench/inference.py [--agents 1,16,64,256] [--kinds mlp,mlp-fs,mlp-fs-enc,gpt2]
+                                    [--seconds 0.5]
 
 Exports a default-size policy of each kind, pins this process to one core, and times one frame
-of :class:`opfor.runtime.PolicyRuntime` for N agents (ring writes, window gathering, one
-onnxruntime call on one thread; gpt2 from each agent's KV cache), each agent playing its own
-recorded episode of the reference machine (a fresh 50k-step recording), and beside it
-``mlpfs_int8`` (``int8=True``; ``_checked``: the share of decisions the float graph took again)
-and ``gpt2_window`` (``cached=False``). How many decisions int8 leaves to the float graph depends
-on how sure the policy is, so ``mlp-fs`` is cloned for two epochs on that recording first; the
-other kinds' costs do not depend on their weights, which are fresh. In the same command, for
+of :class:`opfor.runtime.PolicyRuntime` for N agents with its defaults (ring writes, window
+gathering, one onnxruntime call on one thread; ``mlp-fs`` with its factored first layer, gpt2
+from each agent's KV cache, ``mlp-fs-enc`` (``mlp-fs`` with ``--frame-features 32``) from each
+agent's kept frame codes), each agent playing its own recorded episode of the reference machine
+(a fresh 50k-step recording), and beside them ``mlpfs_full`` (``factored=False``: the whole
+window graph), ``mlpfs_int8`` (``int8=True``; ``_checked``: the share of decisions the float
+graph took again), ``gpt2_window`` and ``mlpfsenc_window`` (``cached=False``). How many
+decisions int8 leaves to the float graph depends on how sure the policy is, so ``mlp-fs`` is
+cloned for two epochs on that recording first; the other kinds' costs do not depend on their
+weights, which are fresh. In the same command, for
 each kind and N, the baseline is what ``opfor eval`` does per agent: ``PolicyAgent.act`` (torch,
 one thread) once for each of the N agents.
 Every frame is timed alone; ``_us`` is the median frame's wall time, ``_min_us`` the fastest,
@@ -43,9 +47,12 @@ FSM = Path(__file__).resolve().parents[2] / "behaviors" / "killbox_fsm.yaml"
 FRAMES = 200  # consecutive recorded steps each agent plays, then again from the first
 # Beside each kind's default runtime: mlp-fs in checked int8, gpt2 from its window instead of its KV cache.
 VARIANTS = {
-    "mlp-fs": [("", {}), ("_int8", {"int8": True})],
+    "mlp-fs": [("", {}), ("_full", {"factored": False}), ("_int8", {"int8": True})],
     "gpt2": [("", {}), ("_window", {"cached": False})],
+    "mlp-fs-enc": [("", {}), ("_window", {"cached": False})],
 }
+# Benchmark names that are not policy kinds: the PolicyConfig they stand for.
+CONFIGS = {"mlp-fs-enc": {"kind": "mlp-fs", "frame_features": 32}}
 
 
 def episode_frames(dataset, agents: int, frames: int) -> np.ndarray:
@@ -75,7 +82,7 @@ def main() -> None:
     """Time every kind at every N; print one line."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", default="1,16,64,256")
-    ap.add_argument("--kinds", default="mlp,mlp-fs,gpt2")
+    ap.add_argument("--kinds", default="mlp,mlp-fs,mlp-fs-enc,gpt2")
     ap.add_argument("--seconds", type=float, default=0.5, help="timing per figure")
     args = ap.parse_args()
     counts = [int(n) for n in args.agents.split(",")]
@@ -88,12 +95,13 @@ def main() -> None:
         data = load_dataset(record_dataset(FSM, Path(tmp) / "data", steps=50_000, workers=1, progress=False))
         pool = episode_frames(data, max(counts), FRAMES)
         for kind in args.kinds.split(","):
+            policy = PolicyConfig(**CONFIGS.get(kind, {"kind": kind}))
             if kind == "mlp-fs":
                 config = CloneConfig(epochs=2, eval_steps=1000)
-                run = clone(data, Path(tmp) / kind, PolicyConfig(kind=kind), config, progress=False)
+                run = clone(data, Path(tmp) / kind, policy, config, progress=False)
             else:
                 torch.manual_seed(0)
-                net = build_policy(PolicyConfig(kind=kind), env.observation_space, env.action_space)
+                net = build_policy(policy, env.observation_space, env.action_space)
                 run = save_run(Path(tmp) / kind, net, ArenaConfig(), config={}, metrics={})
             path = export_onnx(run, Path(tmp) / f"{kind}.onnx")
             name = kind.replace("-", "")
