@@ -29,9 +29,11 @@ demo: $(STAMP)
 	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 100000 --workers 2
 	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 4 \
 		--dagger 3 --dagger-episodes 30 --dagger-epochs 2 --dagger-eval-episodes 10
+	# PPO behind the shield, charged for every proposal the shield overrides (docs/refinement.md);
 	# exit 3 means no evaluation point kept the rule: the run is written anyway and the demo goes on.
 	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.95' \
-		--bc-strength 0.5 --eval-every 10000 --eval-episodes 5 --final-episodes 10 || [ $$? -eq 3 ]
+		--shield reload-on-forward --bc-strength 0.5 --eval-every 10000 --eval-episodes 5 --final-episodes 10 \
+		|| [ $$? -eq 3 ]
 	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/refined --episodes 1 --out $(DEMO)/compare.rrd
 	# exit 3 means a retention rule failed: the report says which, and the table below shows it.
 	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/clone \
