@@ -18,8 +18,9 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job, end to end at the tutorial's scale (docs/tutorial.md sections 7-11, the same
-# commands; 331 s on 2 cores at load 3): author -> record -> clone with DAgger -> refine
-# under the retention constraint -> rerun recording -> retention report -> the headline table.
+# commands; 228 s on 2 cores at load 7.7): author -> record -> clone with DAgger -> refine
+# under the retention constraint, behind the shield -> rerun recording -> retention report ->
+# the headline table, checked against the tutorial's.
 # Outputs land in $(DEMO)/. The full-scale runs (1M steps, paper-sized training) are in docs/results.md.
 DEMO ?= out/demo
 demo: $(STAMP)
