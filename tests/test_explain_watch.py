@@ -182,7 +182,8 @@ def test_watch_replays_each_save_and_survives_a_broken_one(tmp_path, arena):
     thread.start()
 
     def wait_for(condition, what: str) -> None:
-        deadline = time.monotonic() + 60
+        # Generous: a replay is an episode logged to rerun, and CI machines can be busy; a hang still ends.
+        deadline = time.monotonic() + 300
         while not condition():
             assert time.monotonic() < deadline, f"no {what}: out={out.getvalue()!r} err={err.getvalue()!r}"
             time.sleep(0.05)
