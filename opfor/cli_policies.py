@@ -297,6 +297,13 @@ def _export_shielded(run, args: argparse.Namespace) -> int:
     return 0
 
 
+def _step_graph(path: Path) -> Path | None:
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    return path.with_name(meta["opfor.step"]) if "opfor.step" in meta else None
+
+
 def cmd_export(args: argparse.Namespace) -> int:
     """Export a run to ONNX and check onnxruntime against torch on a rollout."""
     from opfor.export import check_export, export_onnx
@@ -319,6 +326,9 @@ def cmd_export(args: argparse.Namespace) -> int:
     path = export_onnx(run, args.onnx)
     frames, obs_dim = run.policy.observation_space.shape
     print(f"{path}: input 'window' float32 (batch, {frames}, {obs_dim}); outputs 'action', 'probs', 'value'")
+    step = _step_graph(path)
+    if step is not None:
+        print(f"{step}: the per-decision graph opfor.runtime uses (a new observation and the kept context)")
     if args.check_steps:
         agree, total = check_export(run, path, args.check_steps)
         print(f"onnxruntime chose torch's action at {agree} of {total} decisions of a rollout")

@@ -345,7 +345,13 @@ def test_clone_eval_export_commands(dataset, tmp_path, capsys):
     assert "median" in capsys.readouterr().out
 
     assert main(["export", str(out), "--onnx", str(tmp_path / "p.onnx"), "--check-steps", "50"]) == 0
-    assert "at 50 of 50 decisions" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "at 50 of 50 decisions" in printed and "per-decision graph" not in printed
+    coded = tmp_path / "coded"
+    args = ["clone", str(dataset.path), "--policy", "mlp-fs", "--frames", "3", "--frame-features", "4"]
+    assert main([*args, "--out", str(coded), "--epochs", "1", "--hidden", "32", "--no-progress"]) == 0
+    assert main(["export", str(coded), "--onnx", str(tmp_path / "c.onnx"), "--check-steps", "0"]) == 0
+    assert f"{tmp_path / 'c.step.onnx'}: the per-decision graph" in capsys.readouterr().out
 
     assert main(["clone", str(tmp_path), "--out", str(tmp_path / "x"), "--no-progress"]) == 1
     assert "not an opfor dataset" in capsys.readouterr().err
