@@ -9,29 +9,21 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import replace
 from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 import torch
+from refine_helpers import enemies_arena
 
-from opfor.arena import ArenaConfig
 from opfor.cli import main
 from opfor.data import dataset_info, load_dataset
 from opfor.policies import load_run
 
 ROOT = Path(__file__).resolve().parents[1]
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
-BASE = ArenaConfig()
-ARENA = replace(
-    BASE,
-    name="sparse",
-    size=30.0,
-    soldiers=replace(BASE.soldiers, count=12, enemy_fraction=1.0),
-    episode_steps=200,
-)
+ARENA = enemies_arena("sparse", 12)
 
 
 @pytest.fixture(scope="module")

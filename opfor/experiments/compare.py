@@ -56,24 +56,26 @@ def run_dir(out: Path, method: Method, seed: int) -> Path:
     return out / "runs" / method.slug / f"seed-{seed}"
 
 
-def run_settings(config: CompareConfig, method: Method, seed: int) -> dict[str, Any]:
-    """Everything a run depends on, as plain values (the behavior file by its sha256)."""
+def _stages(config: CompareConfig, method: Method, seed: int) -> dict[str, Any]:
     from opfor.typedconfig import to_plain
 
     s = config.settings(method, seed=seed)
-    plain = {name: to_plain(getattr(s, name)) for name in method.stages}
+    return {name: to_plain(getattr(s, name)) for name in method.stages} | {
+        "kind": method.kind,
+        "test": repr(config.test),
+    }
+
+
+def run_settings(config: CompareConfig, method: Method, seed: int) -> dict[str, Any]:
+    """Everything a run depends on, as plain values (the behavior file by its sha256)."""
     behavior = hashlib.sha256(Path(config.behavior).read_bytes()).hexdigest()
-    return plain | {"kind": method.kind, "behavior": behavior, "test": repr(config.test)}
+    return _stages(config, method, seed) | {"behavior": behavior}
 
 
 def settings_key(config: CompareConfig, method: Method, seed: int) -> str:
-    """A short hash of :func:`run_settings`, for the tables and for runs kept before settings were stored."""
-    from opfor.typedconfig import to_plain
-
+    """A short hash of what a run depends on, for runs kept before their settings were stored."""
     # The form of the first releases (the behavior's whole text), so their kept runs still match.
-    s = config.settings(method, seed=seed)
-    plain = {name: to_plain(getattr(s, name)) for name in method.stages}
-    plain |= {"kind": method.kind, "behavior": Path(config.behavior).read_text(), "test": repr(config.test)}
+    plain = _stages(config, method, seed) | {"behavior": Path(config.behavior).read_text()}
     return hashlib.sha256(json.dumps(plain, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
