@@ -116,6 +116,9 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
 
     p = colsub.add_parser("methods", help="list the methods and the settings --set accepts")
     p.add_argument("method", nargs="?", metavar="NAME", help="one method's settings with their values")
+    p.add_argument(
+        "--env", metavar="TASK", help="the settings on this task (its own defaults on top: lunar-sparse, ...)"
+    )
     p.set_defaults(func=cmd_methods)
 
 
@@ -192,11 +195,15 @@ def cmd_methods(args: argparse.Namespace) -> int:
         return 0
     spec = resolve_method(args.method)
     params = hyperparameters(algorithm_class(spec.algorithm))
-    ours, paper = method_settings(spec), method_settings(spec, paper=True)
-    print(f"{spec.name}: {spec.doc}")
+    ours, paper = method_settings(spec, task=args.env), method_settings(spec, paper=True)
+    anywhere = method_settings(spec)
+    task_own = {k for k in ours if ours[k] != anywhere.get(k)}  # what the task's own defaults changed
+    print(f"{spec.name}: {spec.doc}" + (f" (on {args.env})" if args.env else ""))
     for name, (tp, default) in params.items():
         value = ours.get(name, default)
         mark = "" if value == paper.get(name, default) else f"   (--paper: {paper.get(name, default)})"
+        if name in task_own:
+            mark += f"   ({args.env}'s own default)"
         print(f"  {name} = {value}  [{tp.__name__}]{mark}")
     for name in ("net_arch", "activation"):
         if name in ours:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import gymnasium as gym
 import numpy as np
 import pytest
 from col_helpers import lander_demos, pendulum_demos
@@ -11,7 +12,7 @@ from col_helpers import lander_demos, pendulum_demos
 from opfor.cli import main
 from opfor.col.compare import compare_runs
 from opfor.col.methods import METHODS
-from opfor.col.train import read_rows, train_run, write_json, write_rows
+from opfor.col.train import make_model, read_rows, train_run, write_json, write_rows
 from opfor.errors import OpforError
 
 # Tiny networks and batches, so that a few hundred steps of every method take seconds.
@@ -226,6 +227,31 @@ def test_methods_lists_every_method_and_its_settings(capsys):
     assert (
         "batch_size = 256  [int]   (--paper: 512)" in out and "tau = 0.005  [float]   (--paper: 0.001)" in out
     )
+
+
+def test_a_tasks_own_defaults_sit_between_cols_and_the_methods_and_users(monkeypatch, capsys):
+    from opfor.col.methods import DEVIATIONS, method_settings
+    from opfor.col.tasks import TASKS, Task
+
+    task = Task(
+        "pendulum-own", "Pendulum-v1", col_settings={"q_filter": False, "gamma": 0.9, "lambda_bc": 0.5}
+    )
+    monkeypatch.setitem(TASKS, task.name, task)
+    col = method_settings(METHODS["col"], task=task.name)
+    assert col["q_filter"] is False and col["gamma"] == 0.9 and DEVIATIONS["q_filter"] is True
+    assert method_settings(METHODS["col"])["q_filter"] is True  # no task: CoL's defaults
+    assert method_settings(METHODS["col-bc"], task=task.name)["lambda_bc"] == 0.0  # the method wins
+    assert method_settings(METHODS["col"], {"gamma": 0.95}, task=task.name)["gamma"] == 0.95  # --set wins
+    assert "gamma" not in method_settings(METHODS["td3+bc"], task=task.name)
+    assert "gamma" not in method_settings(METHODS["col"], paper=True, task=task.name)
+    assert main(["col", "methods", "col", "--env", task.name]) == 0
+    out = capsys.readouterr().out
+    assert "gamma = 0.9  [float]   (--paper: 0.99)   (pendulum-own's own default)" in out
+    assert "tau = 0.005  [float]   (--paper: 0.001)\n" in out
+    model = make_model(
+        METHODS["col"], gym.make("Pendulum-v1"), pendulum_demos(1), seed=0, overrides=SMALL, task=task.name
+    )
+    assert model.gamma == 0.9 and model.q_filter is False
 
 
 def test_eval_and_inspect_accept_a_col_run(tmp_path, capsys):

@@ -190,15 +190,19 @@ def hyperparameters(cls: type) -> dict[str, tuple[type, Any]]:
 
 
 def method_settings(
-    method: Method, overrides: dict[str, Any] | None = None, paper: bool = False
+    method: Method, overrides: dict[str, Any] | None = None, paper: bool = False, task: str | None = None
 ) -> dict[str, Any]:
     """The method's settings with the user's overrides on top, checked against its algorithm.
 
-    Cycle-of-Learning's family starts from :data:`DEVIATIONS` unless ``paper`` asks for the
-    paper's values everywhere.
+    Cycle-of-Learning's family starts from :data:`DEVIATIONS`, then the ``task``'s own defaults
+    (:attr:`~opfor.col.tasks.Task.col_settings`), unless ``paper`` asks for the paper's values everywhere.
     """
     params = hyperparameters(algorithm_class(method.algorithm))
-    base = DEVIATIONS if method.algorithm == "col" and method.name != "td3+bc" and not paper else {}
+    base: dict[str, Any] = {}
+    if method.algorithm == "col" and method.name != "td3+bc" and not paper:
+        from opfor.col.tasks import resolve_task
+
+        base = {**DEVIATIONS, **(resolve_task(task).col_settings if task is not None else {})}
     settings = {**base, **method.settings, **(overrides or {})}
     for name in settings:
         if name not in params and name not in POLICY_SETTINGS:

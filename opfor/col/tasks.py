@@ -9,7 +9,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -45,12 +46,18 @@ class SparseEpisodeReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 @dataclass(frozen=True)
 class Task:
-    """A named task: the gymnasium id it makes, and whether its reward is made sparse."""
+    """A named task: the gymnasium id it makes, whether its reward is made sparse, its CoL defaults.
+
+    ``col_settings`` are Cycle-of-Learning's own defaults on this task, on top of
+    :data:`~opfor.col.methods.DEVIATIONS` and beneath a method's settings and the user's ``--set``
+    (each chosen on tuning seeds; ``docs/col.md`` says why).
+    """
 
     name: str
     env_id: str
     sparse: bool = False
     doc: str = ""
+    col_settings: dict[str, Any] = field(default_factory=dict)
 
 
 TASKS: dict[str, Task] = {

@@ -142,9 +142,10 @@ def make_model(
     overrides: dict[str, Any] | None = None,
     tensorboard_log: str | None = None,
     paper: bool = False,
+    task: str | None = None,
 ):
-    """The method's SB3 model on ``env``, its expert memory holding ``demos``."""
-    settings = method_settings(method, overrides, paper)
+    """The method's SB3 model on ``env``, its expert memory holding ``demos``, with ``task``'s defaults."""
+    settings = method_settings(method, overrides, paper, task)
     kwargs = policy_kwargs(settings)
     cls = algorithm_class(method.algorithm)
     if kwargs:
@@ -397,7 +398,7 @@ def train_run(
         started = time.perf_counter() - float(state["seconds"])
         remaining = steps - int(state["steps"])
     else:
-        model = make_model(spec, env, demonstrations, seed, overrides, paper=paper)
+        model = make_model(spec, env, demonstrations, seed, overrides, paper=paper, task=task)
         rows, started, remaining = [], time.perf_counter(), steps
         write_json(
             run / "run.json",
@@ -412,7 +413,7 @@ def train_run(
                 "paper": paper,
                 "arena": arena,
                 "overrides": _jsonable(overrides or {}),
-                "settings": _jsonable(method_settings(spec, overrides, paper)),
+                "settings": _jsonable(method_settings(spec, overrides, paper, task)),
                 "demos": _demos_summary(demonstrations),
                 "versions": _versions(),
                 "torch_threads": th.get_num_threads(),
