@@ -240,6 +240,9 @@ def test_a_tasks_own_defaults_sit_between_cols_and_the_methods_and_users(monkeyp
     col = method_settings(METHODS["col"], task=task.name)
     assert col["q_filter"] is False and col["gamma"] == 0.9 and DEVIATIONS["q_filter"] is True
     assert method_settings(METHODS["col"])["q_filter"] is True  # no task: CoL's defaults
+    # The shipped tasks: the kill-box trains without the Q-filter, the lander tasks with it.
+    assert method_settings(METHODS["col"], task="killbox-continuous")["q_filter"] is False
+    assert all(method_settings(METHODS["col"], task=t)["q_filter"] for t in ("lunar-dense", "lunar-sparse"))
     assert method_settings(METHODS["col-bc"], task=task.name)["lambda_bc"] == 0.0  # the method wins
     assert method_settings(METHODS["col"], {"gamma": 0.95}, task=task.name)["gamma"] == 0.95  # --set wins
     assert "gamma" not in method_settings(METHODS["td3+bc"], task=task.name)

@@ -70,7 +70,16 @@ TASKS: dict[str, Task] = {
             sparse=True,
             doc="LunarLanderContinuous-v3, the episode's summed reward at its last step only",
         ),
-        Task("killbox-continuous", "opfor/KillBoxContinuous-v0", doc="the kill-box with a Box action"),
+        Task(
+            "killbox-continuous",
+            "opfor/KillBoxContinuous-v0",
+            doc="the kill-box with a Box action",
+            # The Q-filter, once fully on (20k steps in), broke the cloned state machine on both
+            # tuning seeds (50 of their own evaluation episodes: 101 at 71.4 by 15k, then -104.9 at
+            # 20k and 48.3 at 30k; 102 at 55.7, then -137.0 and -14.1); without it they held
+            # 60.6-66.7 and 60.8-63.9 over the 30k steps (63.6 and 62.8 at 30k).
+            col_settings={"q_filter": False},
+        ),
     )
 }
 
