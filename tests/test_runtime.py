@@ -201,7 +201,34 @@ def test_batched_actions_equal_policy_agent_actions(exported, kind):
                 runtime.reset(ids[k])
                 agents[k].reset()
     assert decisions > 1000 and sum(episodes) >= 16
-    assert runtime.probs.shape == (len(deciding), 7) and runtime.values.shape == (len(deciding),)
+    assert runtime.probs.shape == (len(deciding), 7) and runtime.values.shape == (0,)
+
+
+@pytest.mark.parametrize("kind", VARIANTS)
+def test_values_on_request_without_changing_the_actions(exported, dataset, kind):
+    """With values=True every graph keeps its value head: the same actions and distributions as
+    without it, and torch's value estimates; without, the value head is not in the graphs."""
+    import onnx
+
+    run, path = exported[kind]
+    source = WindowSource(dataset, run.frames, 0.99)
+    refs = [r for r in dataset.episodes if r.length >= 30][:8]
+    plain = PolicyRuntime(path, max_agents=len(refs))
+    valued = PolicyRuntime(path, max_agents=len(refs), values=True)
+    ids = np.array([plain.add() for _ in refs])
+    assert [valued.add() for _ in refs] == list(ids)
+    for t in range(30):
+        rows = np.array([dataset.offsets[r.shard] + r.start + t for r in refs])
+        obs = dataset.take("obs", rows)
+        np.testing.assert_array_equal(plain.act(ids, obs), valued.act(ids, obs))
+        np.testing.assert_allclose(plain.probs, valued.probs, atol=1e-6)
+        assert plain.values.shape == (0,)
+    with torch.inference_mode():
+        want = run.policy.logits_and_values(torch.from_numpy(source.windows(rows)))[1].numpy()
+    np.testing.assert_allclose(valued.values, want.reshape(-1), atol=1e-4)
+    graph = plain._tail if plain.factored else plain.session
+    assert "value" not in [o.name for o in graph.get_outputs()]
+    assert "value" in [o.name for o in onnx.load(str(path)).graph.output]
 
 
 def test_sampled_actions_follow_the_distribution(exported):

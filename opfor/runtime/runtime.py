@@ -36,8 +36,9 @@ class PolicyRuntime:
     ``add()`` gives an agent id whose history starts empty; ``act(ids, observations)`` is one
     decision for each listed agent, in one batch; ``reset(id)`` starts that agent's next episode
     (zeros before its next observation, as in training); ``remove(id)`` frees the id. Agents not
-    listed in a frame keep their history as it was. After ``act``, :attr:`probs` and
-    :attr:`values` hold the action distributions and value estimates of that batch, row for row.
+    listed in a frame keep their history as it was. After ``act``, :attr:`probs` holds the action
+    distributions of that batch, row for row, and with ``values=True`` :attr:`values` their value
+    estimates (without, the graphs run without the value head, which acting does not need).
     ``cached`` (default: whenever the export has a step graph: ``gpt2``, and ``mlp-fs`` with a frame
     encoder) keeps each agent's KV cache, or the codes of its older frames, instead of its window.
     ``factored`` (default: whenever the window graph allows it, i.e. ``mlp-fs`` over the raw window
@@ -56,11 +57,12 @@ class PolicyRuntime:
         int8_margin: float = 0.25,
         cached: bool = True,
         factored: bool = True,
+        values: bool = False,
     ):
         path = Path(path)
         if max_agents < 1:
             raise ValueError(f"max_agents must be at least 1, got {max_agents}")
-        window_graph = _session(path, threads)
+        window_graph = _session(path, threads, values)
         meta = window_graph.get_modelmeta().custom_metadata_map
         if "opfor.frames" not in meta:
             raise OpforError(
@@ -77,6 +79,7 @@ class PolicyRuntime:
         self._free = list(range(max_agents - 1, -1, -1))
         self.probs = np.zeros((0, len(self.action_names)), np.float32)
         self.values = np.zeros(0, np.float32)
+        self._heads = 3 if values else 2  # the outputs before a step graph's state: action, probs[, value]
         self.int8_margin = int8_margin
         self.checked = 0
         """How many decisions of the last ``act`` the float graph took again (``int8`` only)."""
@@ -87,7 +90,7 @@ class PolicyRuntime:
         if self.cached:
             if int8:
                 raise ValueError("int8 is for the window graph: pass cached=False to use it with this policy")
-            self.session = _session(path.with_name(meta["opfor.step"]), threads)
+            self.session = _session(path.with_name(meta["opfor.step"]), threads, values)
             step_meta = self.session.get_modelmeta().custom_metadata_map
         if self.cached and "opfor.frame_code" in step_meta:
             # mlp-fs with a frame encoder: each agent keeps the codes of its window's older frames,
@@ -117,7 +120,7 @@ class PolicyRuntime:
             self._batch = np.zeros((max_agents, self.frames, self.obs_dim), np.float32)
             threads_used = window_graph.get_session_options().intra_op_num_threads
             if int8:
-                self._int8 = onnx_session(_int8_first_layer(path), threads_used)
+                self._int8 = onnx_session(_outputs(_int8_first_layer(path), values), threads_used)
             elif factored and self.frames > 1 and self.obs_dim > 2 and (self.obs_dim - 2) % 5 == 0:
                 # (One frame, mlp: the layer is small already; the table costs more than it saves.)
                 import onnx
@@ -127,7 +130,7 @@ class PolicyRuntime:
                 if layer is not None and layer.weight.shape[1] == self.frames * self.obs_dim:
                     self._sums = TypeSums(layer, max_agents, self.frames, self.obs_dim)
                     tail = tail_graph(model, layer, self.frames, self.obs_dim)
-                    self._tail = onnx_session(tail, threads_used)
+                    self._tail = onnx_session(_outputs(tail, values), threads_used)
 
     @property
     def factored(self) -> bool:
@@ -200,34 +203,37 @@ class PolicyRuntime:
         if self._sums is not None:
             if self._sums.write(self.ring, ids, obs):
                 dense, partial = self._sums.first_layer(self.ring.head, ids)
-                actions, self.probs, self.values = self._tail.run(None, {"dense": dense, "partial": partial})
-                return actions
+                return self._decide(self._tail.run(None, {"dense": dense, "partial": partial}))
             self.full_frames += 1
             windows = self.ring.gather(ids, self._batch)
-            actions, self.probs, self.values = self.session.run(None, {"window": windows})
-            return actions
+            return self._decide(self.session.run(None, {"window": windows}))
         windows = self.ring.push(ids, obs, self._batch)
         if self._int8 is None:
-            actions, self.probs, self.values = self.session.run(None, {"window": windows})
-            return actions
-        actions, self.probs, self.values = self._int8.run(None, {"window": windows})
+            return self._decide(self.session.run(None, {"window": windows}))
+        actions = self._decide(self._int8.run(None, {"window": windows}))
         top2 = np.partition(self.probs, -2, axis=1)[:, -2:]
         with np.errstate(divide="ignore"):
             close = np.flatnonzero(np.log(top2[:, 1]) - np.log(top2[:, 0]) < self.int8_margin)
         self.checked = len(close)
         if len(close):
             again = self.session.run(None, {"window": windows[close]})
-            for out, fixed in zip((actions, self.probs, self.values), again, strict=True):
+            for out, fixed in zip((actions, self.probs, self.values), again, strict=False):
                 out[close] = fixed
         return actions
+
+    def _decide(self, out: list[np.ndarray]) -> np.ndarray:
+        """The actions of a graph's outputs; its distributions (and values) kept in the attributes."""
+        self.probs = out[1]
+        self.values = out[2] if self._heads == 3 else self.values[:0]
+        return out[0]
 
     def _step(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
         if self._codes is not None:
             past = self._codes.gather(ids, self._past)
             feeds = {"observation": obs, "past": past}
-            actions, self.probs, self.values, code = self.session.run(None, feeds)
-            self._codes.write(ids, code)
-            return actions
+            out = self.session.run(None, feeds)
+            self._codes.write(ids, out[self._heads])
+            return self._decide(out)
         # Agents 0..n-1 in order (every agent deciding every frame) read and write their caches in
         # place; any other set is gathered and scattered back.
         first = int(ids[0])
@@ -238,11 +244,10 @@ class PolicyRuntime:
             for name, part in zip(("past_key", "past_value", "past_mask"), layer, strict=True):
                 feeds[f"{name}_{i}"] = part[rows]
         out = self.session.run(None, feeds)
-        actions, self.probs, self.values = out[:3]
         for i, layer in enumerate(self._cache):
             for j, part in enumerate(layer):
-                part[rows] = out[3 + 3 * i + j]
-        return actions
+                part[rows] = out[self._heads + 3 * i + j]
+        return self._decide(out)
 
     def _clear(self, agent: int) -> None:
         if self._codes is not None:
@@ -261,16 +266,43 @@ class PolicyRuntime:
             raise ValueError(f"agent {agent} is not active")
 
 
-def _session(path: Path, threads: int | None) -> Any:
+def _session(path: Path, threads: int | None, values: bool) -> Any:
     if not path.is_file():
         raise OpforError(
             Diagnostic(Location(str(path)), "no such ONNX file"),
             hint="write one with: opfor export RUN --onnx FILE",
         )
     try:
-        return onnx_session(str(path), threads)
-    except Exception as exc:  # onnxruntime raises its own exception types for unreadable files
+        return onnx_session(str(path) if values else _outputs(path.read_bytes(), values), threads)
+    except Exception as exc:  # onnxruntime (and onnx) raise their own exception types for unreadable files
         raise OpforError(Diagnostic(Location(str(path)), f"onnxruntime cannot load it: {exc}")) from None
+
+
+def _outputs(model: bytes, values: bool) -> bytes:
+    """The graph as it is, or, without ``values``, without its ``value`` output and the nodes only
+    that output needs (an opfor policy's value head: a game's agents act on ``probs`` alone)."""
+    if values:
+        return model
+    import onnx
+
+    proto = onnx.load_from_string(model)
+    graph = proto.graph
+    kept = [o for o in graph.output if o.name != "value"]
+    if len(kept) == len(graph.output):
+        return model
+    needed = {o.name for o in kept}
+    for node in reversed(graph.node):
+        if needed.intersection(node.output):
+            needed.update(node.input)
+    nodes = [n for n in graph.node if needed.intersection(n.output)]
+    del graph.output[:]
+    graph.output.extend(kept)
+    del graph.node[:]
+    graph.node.extend(nodes)
+    inits = [i for i in graph.initializer if i.name in needed]
+    del graph.initializer[:]
+    graph.initializer.extend(inits)
+    return proto.SerializeToString()
 
 
 def _int8_first_layer(path: Path) -> bytes:

@@ -10,7 +10,8 @@ from each agent's KV cache, ``mlp-fs-enc`` (``mlp-fs`` with ``--frame-features 3
 agent's kept frame codes), each agent playing its own recorded episode of the reference machine
 (a fresh 50k-step recording), and beside them ``mlpfs_full`` (``factored=False``: the whole
 window graph), ``mlpfs_int8`` (``int8=True``; ``_checked``: the share of decisions the float
-graph took again), ``gpt2_window`` and ``mlpfsenc_window`` (``cached=False``). How many
+graph took again), ``mlpfs_values`` (``values=True``: the value head too, which acting does not
+need), ``gpt2_window`` and ``mlpfsenc_window`` (``cached=False``). How many
 decisions int8 leaves to the float graph depends on how sure the policy is, so ``mlp-fs`` is
 cloned for two epochs on that recording first; the other kinds' costs do not depend on their
 weights, which are fresh. In the same command, for
@@ -47,7 +48,12 @@ FSM = Path(__file__).resolve().parents[2] / "behaviors" / "killbox_fsm.yaml"
 FRAMES = 200  # consecutive recorded steps each agent plays, then again from the first
 # Beside each kind's default runtime: mlp-fs in checked int8, gpt2 from its window instead of its KV cache.
 VARIANTS = {
-    "mlp-fs": [("", {}), ("_full", {"factored": False}), ("_int8", {"int8": True})],
+    "mlp-fs": [
+        ("", {}),
+        ("_values", {"values": True}),
+        ("_full", {"factored": False}),
+        ("_int8", {"int8": True}),
+    ],
     "gpt2": [("", {}), ("_window", {"cached": False})],
     "mlp-fs-enc": [("", {}), ("_window", {"cached": False})],
 }
