@@ -18,8 +18,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # The main job, end to end at the tutorial's scale (docs/tutorial.md sections 7-11, the same
-# commands; 228 s on 2 cores at load 7.7): author -> record -> clone with DAgger -> refine
-# under the retention constraint, behind the shield -> rerun recording -> retention report ->
+# commands; see README for its wall time): author -> record -> clone -> refine under the
+# retention constraint -> rerun recording -> retention report, alone and behind the shield ->
 # the headline table, checked against the tutorial's.
 # Outputs land in $(DEMO)/. The full-scale runs (1M steps, paper-sized training) are in docs/results.md.
 DEMO ?= out/demo
@@ -27,14 +27,12 @@ demo: $(STAMP)
 	$(BIN)/opfor validate behaviors/*.yaml arenas/*.yaml
 	$(BIN)/opfor run behaviors/killbox_fsm.yaml --episodes 5 --seed 0
 	rm -rf $(DEMO)
-	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 100000 --workers 2
-	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 4 \
-		--dagger 3 --dagger-episodes 30 --dagger-epochs 2 --dagger-eval-episodes 10
-	# PPO behind the shield, charged for every proposal the shield overrides (docs/refinement.md);
-	# exit 3 means no evaluation point kept the rule: the run is written anyway and the demo goes on.
+	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 400000 --workers 2
+	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 3
+	# PPO under the reload-on-forward constraint (docs/refinement.md); exit 3 would mean that no
+	# evaluation point kept the rule: the run is written anyway and the demo goes on.
 	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.95' \
-		--shield reload-on-forward --bc-strength 0.5 --eval-every 10000 --eval-episodes 5 --final-episodes 10 \
-		|| [ $$? -eq 3 ]
+		--bc-strength 0.5 --eval-every 10000 --eval-episodes 20 --final-episodes 10 || [ $$? -eq 3 ]
 	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/refined --episodes 1 --out $(DEMO)/compare.rrd
 	# exit 3 means a retention rule failed: the report says which, and the table below shows it.
 	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/clone \

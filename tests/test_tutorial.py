@@ -1,7 +1,7 @@
 """docs/tutorial.md's commands run as written, and the figures it quotes are what they print.
 
 The cheap, deterministic steps (validate, run, record, dataset info) run at the tutorial's own
-scale and their quoted numbers are checked exactly. The learning steps (clone with DAgger,
+scale and their quoted numbers are checked exactly. The learning steps (clone,
 refine, retention, inspect) run the very command lines of the tutorial at a reduced scale (fewer
 epochs, rounds, decisions and episodes, a smaller network: the substitutions in ``REDUCED`` and
 ``REDUCED_EXTRA``), which checks that each
@@ -25,13 +25,7 @@ TUTORIAL = (ROOT / "docs" / "tutorial.md").read_text()
 
 # option -> the value it takes in the reduced run of a learning step
 REDUCED = {
-    "clone": {
-        "--epochs": "1",
-        "--dagger": "1",
-        "--dagger-episodes": "2",
-        "--dagger-epochs": "1",
-        "--dagger-eval-episodes": "1",
-    },
+    "clone": {"--epochs": "1"},
     "refine": {"--steps": "1024", "--eval-every": "1024", "--eval-episodes": "1", "--final-episodes": "1"},
     "eval": {"--episodes": "2"},
     "retention": {"--episodes": "2"},
@@ -124,7 +118,7 @@ def test_the_pipeline_runs_as_written_and_its_recording_is_the_one_quoted(workdi
         # refine and retention exit 3 when a --retain rule fails: at this scale it may.
         assert code in ((0, 3) if args[0] in ("refine", "retention") else (0,)), (args, err)
         if args[0] == "clone":
-            assert "dagger fit 1: closed-loop agreement" in out
+            assert "test accuracy" in out
     assert (workdir / "reports" / "ppo" / "report.html").is_file()
     assert list(workdir.glob("*.rrd")), "the inspect step wrote its recording"
 
