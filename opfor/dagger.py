@@ -61,7 +61,7 @@ from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
-LABELS = ("shadow", "owed")
+LABELS = ("shadow", "owed", "resync")
 KEEP = ("best", "last")
 WORK = "dagger"
 STATE = "state.json"
@@ -96,7 +96,9 @@ class DaggerConfig:
         "shadow",
         "shadow: each step is labelled with the behavior's action as it runs beside the trajectory; "
         "owed: after a step that leaves a state machine's state (neither its action nor its on_enter "
-        "action) the on_enter action is the label until the policy takes it",
+        "action) the on_enter action is the label until the policy takes it; resync: owed, and a "
+        "decision into a new state where the policy kept the old state's action is undone (the machine "
+        "stays, one decision longer, and moves at the next), so its timers count the policy's steps",
     )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
@@ -163,12 +165,20 @@ def collect_round(
     later step ``forward``: a policy that fell out of step with the machine (late out of a turn,
     a stray step back) learns to start forward without the reload, the authored habit broken by
     its own labels.
+
+    ``labels="resync"``: owed, and the machine's memory follows the policy when the policy is
+    late. A decision that moved the machine into a new state while the policy kept doing the old
+    state's action (one more step forward at the line where the machine backs off, one more step
+    back or turn) is undone: the machine is still in the old state, one decision longer, and
+    takes the transition (and labels its entry action) at the next decision if it still holds.
+    The shadow's timers then count the steps the policy took: the three steps back start where
+    the policy starts backing, as in the recording, instead of ending a step early.
     """
     from opfor.policies import PolicyAgent
     from opfor.retention.check import shadow_of
 
     shadow = shadow_of(behavior)
-    owed = labels == "owed"
+    owed, resync = labels in ("owed", "resync"), labels == "resync"
     agents = {
         mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
         for mode in ("argmax", "sampled")
@@ -188,11 +198,20 @@ def collect_round(
         start, total, t = len(cols["actions"]), 0.0, 0
         while True:
             percepts = read(obs)
+            before = shadow.memory() if resync else None
             label_action = shadow.act(percepts)
             own = agent.act(obs, percepts)
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
-            if owed:
+            label_index = shadow.label_index
+            if (
+                resync
+                and shadow.state != before[0]
+                and executed != label_action
+                and executed == shadow.states[before[0]].action
+            ):
+                shadow.recall((before[0], before[1] + 1, before[2]))
+            elif owed:
                 state = shadow.states[shadow.state]
                 if state.on_enter is not None and executed not in (state.on_enter, state.action):
                     shadow.owe_entry_action()
@@ -205,7 +224,7 @@ def collect_round(
                 ("truncated", truncated),
                 ("episode", first_episode + k),
                 ("step", t),
-                ("label", shadow.label_index),
+                ("label", label_index),
                 ("events", env.last_events),
             ):
                 cols[name].append(value)
@@ -352,10 +371,10 @@ def dagger_clone(
     ds = load_dataset(dataset)
     path = ds.path
     behavior = recorded_behavior(ds)
-    if dagger.labels == "owed" and not isinstance(behavior, StateMachine):
+    if dagger.labels != "shadow" and not isinstance(behavior, StateMachine):
         raise OpforError(
-            f"--dagger-labels owed needs a state machine (its on_enter actions); {path} was recorded "
-            f"with a {behavior.kind}",
+            f"--dagger-labels {dagger.labels} needs a state machine (its states' memory); {path} was "
+            f"recorded with a {behavior.kind}",
             hint="use --dagger-labels shadow",
         )
     arena = arena or ds.arena

@@ -219,3 +219,86 @@ def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(spar
         assert t not in first and owed["label"][t] == owed["label"][t - 1]
         assert owed["actions"][t] == state.on_enter == RELOAD and shadow["actions"][t] == state.action
         assert executed[t - 1] not in (state.on_enter, state.action)
+
+
+def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("aliases", ROOT / "tools" / "memoryless_aliases.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    m = tool.alias_counts(str(sparse.dataset))
+    ds = load_dataset(sparse.dataset)
+    forward, reload = ds.action_names.index("forward"), ds.action_names.index("reload")
+    # The same counts the slow way: per episode, a table from the observation's bytes to actions.
+    best = starts = reload_aliases = 0
+    for k in range(ds.num_episodes):
+        episode = ds.episode(k)
+        obs, act = episode["obs"], episode["actions"]
+        table: dict[bytes, list[int]] = {}
+        for o, a in zip(obs, act, strict=True):
+            table.setdefault(o.tobytes(), []).append(int(a))
+        best += sum(max(np.bincount(v)) for v in table.values())
+        for t in range(1, len(act)):
+            if act[t] == forward and act[t - 1] != forward:
+                starts += 1
+                reload_aliases += act[t - 1] == reload and obs[t].tobytes() == obs[t - 1].tobytes()
+    assert m["steps"] == ds.num_steps and m["starts"] == starts and m["reload_aliases"] == reload_aliases
+    assert m["accuracy_bound"] == pytest.approx(best / ds.num_steps)
+    # The machine's turn-away exits reload with nothing fired: the recording holds such aliases,
+    # and a policy fitted to it keeps the habit at no more than half of them.
+    assert reload_aliases > 0 and m["accuracy_bound"] < 1.0
+    assert m["fitted_rule_bound"] == pytest.approx(1 - reload_aliases / starts / 2)
+
+
+def test_resync_labels_part_from_owed_ones_only_after_the_policy_was_late(sparse):
+    from opfor.dagger import collect_round, recorded_behavior
+    from opfor.evaluate import rollout
+    from opfor.policies import PolicyAgent
+
+    ds = load_dataset(sparse.dataset)
+    behavior, run = recorded_behavior(ds), load_run(sparse.clone)
+    rounds = {
+        labels: collect_round(run, behavior, ARENA, 4, 77, 0.0, 0, actions="argmax", labels=labels)
+        for labels in ("owed", "resync")
+    }
+    executed = []
+    rollout(PolicyAgent(run, deterministic=True), ARENA, 4, 77, on_step=lambda e, o, a, r: executed.append(a))
+    executed = np.array(executed)
+    owed, resync = rounds["owed"].columns, rounds["resync"].columns
+    np.testing.assert_array_equal(owed["obs"], resync["obs"])
+    action_of = np.array([s.action for s in behavior.states])
+    parted = 0
+    for _, lo, hi, _, _ in rounds["resync"].episodes:
+        state, label = resync["label"][lo:hi], resync["actions"][lo:hi]
+        # Late: the machine moved to a new state while the policy kept the old state's action.
+        late = [
+            u
+            for u in range(1, hi - lo)
+            if state[u] != state[u - 1] and label[u] != executed[lo + u] == action_of[state[u - 1]]
+        ]
+        differ = np.flatnonzero(owed["actions"][lo:hi] != label)
+        if len(differ):
+            parted += 1
+            assert late and late[0] < differ[0]
+    assert parted > 0
+
+
+def test_forward_mass_scores_the_windows_the_policy_acted_on(sparse):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("forward_mass", ROOT / "tools" / "forward_mass.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    states = tool.collect(str(sparse.clone), str(FSM), 6, 5, sampled=True)
+    metrics, top = tool.score(str(sparse.clone), states, 6)
+    # Each step's action was sampled from the probabilities the tool scores, so the breaks the
+    # policy made are a sum of Bernoulli draws whose mean is the expected count.
+    taken, first = states["taken"], states["first"]
+    t = np.arange(len(taken))
+    prev = np.where(t > first, np.r_[-1, taken[:-1]], -1)
+    risky = (prev >= 0) & (prev != 1) & (prev != 6)
+    breaks = int((risky & (taken == 1)).sum())
+    expected = metrics["expected_breaks"] * 6
+    assert expected > 0 and top
+    assert abs(breaks - expected) <= 4 * np.sqrt(expected) + 1

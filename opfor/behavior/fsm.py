@@ -125,6 +125,14 @@ class StateMachine(Behavior):
         """Give the current state's on_enter action again at the next decision (DAgger labels)."""
         self._pending = self.states[self.state].on_enter
 
+    def memory(self) -> tuple[int, int, int | None]:
+        """What the machine remembers between decisions: state, time in it, the owed entry action."""
+        return self.state, self.time_in_state, self._pending
+
+    def recall(self, memory: tuple[int, int, int | None]) -> None:
+        """Go back to a :meth:`memory` (DAgger labels: undo a decision the policy did not follow)."""
+        self.state, self.time_in_state, self._pending = memory
+
     @property
     def label_index(self) -> int:
         """Index of the current state."""
