@@ -9,7 +9,8 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -45,12 +46,18 @@ class SparseEpisodeReward(gym.Wrapper, gym.utils.RecordConstructorArgs):
 
 @dataclass(frozen=True)
 class Task:
-    """A named task: the gymnasium id it makes, and whether its reward is made sparse."""
+    """A named task: the gymnasium id it makes, whether its reward is made sparse, its CoL defaults.
+
+    ``col_settings`` are Cycle-of-Learning's own defaults on this task, on top of
+    :data:`~opfor.col.methods.DEVIATIONS` and beneath a method's settings and the user's ``--set``
+    (each chosen on tuning seeds; ``docs/col.md`` says why).
+    """
 
     name: str
     env_id: str
     sparse: bool = False
     doc: str = ""
+    col_settings: dict[str, Any] = field(default_factory=dict)
 
 
 TASKS: dict[str, Task] = {
@@ -63,7 +70,16 @@ TASKS: dict[str, Task] = {
             sparse=True,
             doc="LunarLanderContinuous-v3, the episode's summed reward at its last step only",
         ),
-        Task("killbox-continuous", "opfor/KillBoxContinuous-v0", doc="the kill-box with a Box action"),
+        Task(
+            "killbox-continuous",
+            "opfor/KillBoxContinuous-v0",
+            doc="the kill-box with a Box action",
+            # The Q-filter, once fully on (20k steps in), broke the cloned state machine on both
+            # tuning seeds (50 of their own evaluation episodes: 101 at 71.4 by 15k, then -104.9 at
+            # 20k and 48.3 at 30k; 102 at 55.7, then -137.0 and -14.1); without it they held
+            # 60.6-66.7 and 60.8-63.9 over the 30k steps (63.6 and 62.8 at 30k).
+            col_settings={"q_filter": False},
+        ),
     )
 }
 
