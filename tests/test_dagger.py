@@ -191,23 +191,40 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
         np.testing.assert_array_equal(np.bincount(seen, minlength=ds.num_steps), expected)
 
 
-def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(sparse):
-    from opfor.arena.killbox import RELOAD
+def _labelled_rounds(sparse, episodes: int, *labels: str):
+    """The behavior, one argmax round per kind of labels (episodes of seed 77), the actions taken."""
     from opfor.dagger import collect_round, recorded_behavior
     from opfor.evaluate import rollout
     from opfor.policies import PolicyAgent
 
-    ds = load_dataset(sparse.dataset)
-    behavior, run = recorded_behavior(ds), load_run(sparse.clone)
+    behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
     rounds = {
-        labels: collect_round(run, behavior, ARENA, 3, 77, 0.0, 0, actions="argmax", labels=labels)
-        for labels in ("shadow", "owed")
+        kind: collect_round(run, behavior, ARENA, episodes, 77, 0.0, 0, actions="argmax", labels=kind)
+        for kind in labels
     }
-    executed = []
-    rollout(PolicyAgent(run, deterministic=True), ARENA, 3, 77, on_step=lambda e, o, a, r: executed.append(a))
-    executed = np.array(executed)
+    executed: list[int] = []
+    agent = PolicyAgent(run, deterministic=True)
+    rollout(agent, ARENA, episodes, 77, on_step=lambda e, o, a, r: executed.append(a))
+    first, *others = rounds.values()
+    for other in others:  # the labels do not steer the policy
+        np.testing.assert_array_equal(first.columns["obs"], other.columns["obs"])
+    return behavior, rounds, np.array(executed)
+
+
+def _tool(name: str):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location(name, ROOT / "tools" / f"{name}.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    return tool
+
+
+def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(sparse):
+    from opfor.arena.killbox import RELOAD
+
+    behavior, rounds, executed = _labelled_rounds(sparse, 3, "shadow", "owed")
     shadow, owed = rounds["shadow"].columns, rounds["owed"].columns
-    np.testing.assert_array_equal(shadow["obs"], owed["obs"])  # the labels do not steer the policy
     differ = np.flatnonzero(shadow["actions"] != owed["actions"])
     assert len(differ) > 0  # the clone skips reloads the machine makes on entering advance
     first = np.array([e[1] for e in rounds["owed"].episodes])
@@ -222,12 +239,7 @@ def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(spar
 
 
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("aliases", ROOT / "tools" / "memoryless_aliases.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
-    m = tool.alias_counts(str(sparse.dataset))
+    m = _tool("memoryless_aliases").alias_counts(str(sparse.dataset))
     ds = load_dataset(sparse.dataset)
     forward, reload = ds.action_names.index("forward"), ds.action_names.index("reload")
     # The same counts the slow way: per episode, a table from the observation's bytes to actions.
@@ -252,21 +264,8 @@ def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_act
 
 
 def test_resync_labels_part_from_owed_ones_only_after_the_policy_was_late(sparse):
-    from opfor.dagger import collect_round, recorded_behavior
-    from opfor.evaluate import rollout
-    from opfor.policies import PolicyAgent
-
-    ds = load_dataset(sparse.dataset)
-    behavior, run = recorded_behavior(ds), load_run(sparse.clone)
-    rounds = {
-        labels: collect_round(run, behavior, ARENA, 4, 77, 0.0, 0, actions="argmax", labels=labels)
-        for labels in ("owed", "resync")
-    }
-    executed = []
-    rollout(PolicyAgent(run, deterministic=True), ARENA, 4, 77, on_step=lambda e, o, a, r: executed.append(a))
-    executed = np.array(executed)
+    behavior, rounds, executed = _labelled_rounds(sparse, 4, "owed", "resync")
     owed, resync = rounds["owed"].columns, rounds["resync"].columns
-    np.testing.assert_array_equal(owed["obs"], resync["obs"])
     action_of = np.array([s.action for s in behavior.states])
     parted = 0
     for _, lo, hi, _, _ in rounds["resync"].episodes:
@@ -285,11 +284,7 @@ def test_resync_labels_part_from_owed_ones_only_after_the_policy_was_late(sparse
 
 
 def test_forward_mass_scores_the_windows_the_policy_acted_on(sparse):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("forward_mass", ROOT / "tools" / "forward_mass.py")
-    tool = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(tool)
+    tool = _tool("forward_mass")
     states = tool.collect(str(sparse.clone), str(FSM), 6, 5, sampled=True)
     metrics, top = tool.score(str(sparse.clone), states, 6)
     # Each step's action was sampled from the probabilities the tool scores, so the breaks the
