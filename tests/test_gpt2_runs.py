@@ -138,3 +138,22 @@ def test_rollout_values_equal_the_update_s():
             )
             torch.testing.assert_close(values.flatten(), batch.old_values, atol=1e-5, rtol=1e-5)
             torch.testing.assert_close(log_prob, batch.old_log_prob, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("kind,lr", [("gpt2", 3e-4), ("mlp-fs", 1e-4), ("mlp", 1e-4)])
+def test_refine_takes_the_policy_kinds_learning_rate_unless_given(tmp_path, kind, lr):
+    """``ppo.learning_rate`` 0 (the default) is the kind's rate: gpt2's updates take larger steps."""
+    from opfor.refinement import RefineConfig, with_overrides
+    from opfor.refinement.config import ppo_learning_rate
+    from opfor.refinement.model import build_model
+    from opfor.refinement.plan import make_plan
+
+    small = {f"policy.{k}": v for k, v in TINY.items()} | {"policy.frames": 6 if kind != "mlp" else 0}
+    cfg = with_overrides(RefineConfig(), {"from_scratch": True, "policy.kind": kind, "envs": 2} | small)
+    assert cfg.ppo.learning_rate == 0
+    model = build_model(make_plan(None, tmp_path, cfg), 0, tmp_path / "tb")
+    assert model.lr_schedule(1.0) == pytest.approx(lr) and ppo_learning_rate(cfg.ppo, kind) == lr
+    given = with_overrides(cfg, {"ppo.learning_rate": 5e-5})
+    assert build_model(make_plan(None, tmp_path, given), 0, tmp_path / "tb").lr_schedule(
+        1.0
+    ) == pytest.approx(5e-5)

@@ -498,7 +498,7 @@ def test_resume_refuses_other_settings(tiny, tmp_path):
 
     with pytest.raises(KeyboardInterrupt):
         refine(tiny.good, tmp_path / "r", cfg, progress=False, lines=False, on_eval=interrupt)
-    with pytest.raises(OpforError, match=r"other settings: ppo.learning_rate: 0.0001 -> 0.001"):
+    with pytest.raises(OpforError, match=r"other settings: ppo.learning_rate: 0.0 -> 0.001"):
         refine(tiny.good, tmp_path / "r", with_overrides(cfg, {"ppo.learning_rate": 1e-3}), resume=True)
     with pytest.raises(OpforError, match="started from"):
         refine(tiny.weak, tmp_path / "r", cfg, resume=True)

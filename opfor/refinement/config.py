@@ -29,7 +29,11 @@ SELECT = ("best", "last")
 class PPOConfig:
     """stable-baselines3 PPO hyperparameters (names as in ``stable_baselines3.PPO``)."""
 
-    learning_rate: float = field(1e-4, "Adam learning rate of the PPO updates", min=0.0)
+    learning_rate: float = field(
+        0.0,
+        "Adam learning rate of the PPO updates; 0: the policy kind's (mlp, mlp-fs 1e-4; gpt2 3e-4)",
+        min=0.0,
+    )
     anneal_lr: bool = field(True, "decay the learning rate linearly to 0 over the run's steps")
     n_steps: int = field(256, "decisions per arena per rollout (a rollout is n_steps * envs)", min=2)
     batch_size: int = field(256, "minibatch size of the PPO updates", min=2)
@@ -50,6 +54,17 @@ class PPOConfig:
         "each; 0: SB3's decisions at random, a window each",
         min=0,
     )
+
+
+# gpt2 takes a larger step: at 1e-4 its updates barely moved it (approximate KL 0.0002 an update) and
+# 100k decisions ended ~6 points below 3e-4 over three seeds; 1e-3 collapsed it (docs/results.md;
+# chosen on validation seeds).
+LEARNING_RATES = {"mlp": 1e-4, "mlp-fs": 1e-4, "gpt2": 3e-4}
+
+
+def ppo_learning_rate(ppo: PPOConfig, kind: str) -> float:
+    """The learning rate PPO uses for a policy of ``kind``: ``ppo.learning_rate``, or the kind's."""
+    return ppo.learning_rate or LEARNING_RATES[kind]
 
 
 @dataclass(frozen=True)

@@ -13,6 +13,7 @@ from pathlib import Path
 
 from opfor.errors import OpforError
 from opfor.policies import OpforPolicy, make_env
+from opfor.refinement.config import ppo_learning_rate
 from opfor.refinement.plan import Plan
 from opfor.refinement.ppo import BCRegulariser, RefinePPO, bc_rows
 from opfor.threads import use_torch_threads
@@ -33,11 +34,12 @@ def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
         wrapper=_wrapper(plan),
     )
     p = cfg.ppo
+    lr = ppo_learning_rate(p, plan.policy_config.kind)
     model = RefinePPO(
         OpforPolicy,
         env,
         # SB3 calls a schedule with the fraction of the run left; resumed runs keep their place.
-        learning_rate=(lambda left: p.learning_rate * left) if p.anneal_lr else p.learning_rate,
+        learning_rate=(lambda left: lr * left) if p.anneal_lr else lr,
         n_steps=p.n_steps,
         batch_size=p.batch_size,
         n_epochs=p.n_epochs,
@@ -122,4 +124,5 @@ def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:
                 f"{', '.join(cfg.bc.actions)} that 'bc.actions' restricts BC to",
                 hint="name actions the recorded behavior takes, or leave bc.actions empty",
             )
-    return BCRegulariser(policy, source, rows, cfg.bc, cfg.ppo.learning_rate, per_update, cfg.seed)
+    lr = ppo_learning_rate(cfg.ppo, plan.policy_config.kind)
+    return BCRegulariser(policy, source, rows, cfg.bc, lr, per_update, cfg.seed)
