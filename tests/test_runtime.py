@@ -273,3 +273,44 @@ def test_docs_game_loop_runs_as_written(exported, tmp_path, monkeypatch):
     (tmp_path / name).write_bytes(Path(path).read_bytes())
     monkeypatch.chdir(tmp_path)
     exec(compile(code, "docs/runtime.md", "exec"), {"__name__": "__main__"})
+
+
+def test_no_agent_fires_an_empty_magazine(exported, dataset, tmp_path):
+    """A policy made to prefer firing everywhere, on recorded states with the magazine emptied: the
+    runtime and PolicyAgent both take the likeliest other action (fire's share spread over the
+    rest), sampled draws never fire; with dry_fire=True both fire; full magazines are unchanged."""
+    import copy
+
+    from opfor.arena import void_actions
+    from opfor.arena.killbox import FIRE
+
+    run = copy.deepcopy(exported["mlp"][0])
+    with torch.no_grad():
+        run.policy.action_net.bias[FIRE] += 8.0
+    path = export_onnx(run, tmp_path / "trigger-happy.onnx")
+    rows = np.arange(0, 3200, 100)
+    full = dataset.take("obs", rows)
+    full = full[full[:, -2] > 0]
+    empty = full.copy()
+    empty[:, -2] = 0.0
+    assert void_actions(empty)[:, FIRE].all() and not void_actions(full).any()
+    n = len(full)
+    guarded, plain = PolicyRuntime(path, max_agents=n), PolicyRuntime(path, max_agents=n, dry_fire=True)
+    ids = np.array([guarded.add() for _ in range(n)])
+    assert [plain.add() for _ in range(n)] == list(ids)
+    wanted = plain.act(ids, empty)
+    assert (wanted == FIRE).all()
+    got = guarded.act(ids, empty)
+    np.testing.assert_array_equal(got, np.where(void_actions(empty), -1.0, plain.probs).argmax(axis=1))
+    assert (guarded.probs[:, FIRE] == 0).all()
+    np.testing.assert_allclose(guarded.probs.sum(axis=1), 1.0, atol=1e-5)
+    for k, obs in enumerate(empty):
+        assert PolicyAgent(run).act(obs) == got[k]
+        assert PolicyAgent(run, dry_fire=True).act(obs) == FIRE
+    draws = np.stack([guarded.act(ids, empty, rng=np.random.default_rng(s)) for s in range(20)])
+    assert not (draws == FIRE).any()
+    sampler = PolicyAgent(run, deterministic=False)
+    assert FIRE not in {sampler.act(empty[0]) for _ in range(200)}
+    np.testing.assert_array_equal(guarded.act(ids, full), plain.act(ids, full))
+    np.testing.assert_array_equal(guarded.probs, plain.probs)
+    assert (plain.probs[:, FIRE] > 0.5).all()

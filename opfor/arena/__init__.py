@@ -1,7 +1,15 @@
 """The kill-box arena: a pymunk gymnasium env configured by ``arenas/*.yaml``, and its percepts."""
 
 from opfor.arena.config import ArenaConfig, load_arena
-from opfor.arena.killbox import ACTIONS, EVENT_NAMES, EpisodeStats, KillBoxEnv, episode_seed
+from opfor.arena.killbox import (
+    ACTIONS,
+    EVENT_NAMES,
+    EpisodeStats,
+    KillBoxEnv,
+    episode_seed,
+    void_actions,
+    without_void,
+)
 from opfor.arena.percepts import PERCEPT_NAMES, PERCEPTS, PerceptReader
 from opfor.behavior.base import Vocabulary
 
@@ -37,4 +45,6 @@ __all__ = [
     "episode_seed",
     "load_arena",
     "register_envs",
+    "void_actions",
+    "without_void",
 ]

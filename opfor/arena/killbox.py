@@ -21,6 +21,34 @@ from opfor.arena.raycast import box_walls, first_hit, ray_offsets, sense
 ACTIONS: tuple[str, ...] = ("noop", "forward", "backward", "turn_left", "turn_right", "fire", "reload")
 NOOP, FORWARD, BACKWARD, TURN_LEFT, TURN_RIGHT, FIRE, RELOAD = range(len(ACTIONS))
 
+
+def void_actions(obs: np.ndarray) -> np.ndarray:
+    """Which of :data:`ACTIONS` would change nothing but cost reward, for each observation of ``obs``.
+
+    ``obs`` is ``(..., obs_dim)``; the result is a bool ``(..., len(ACTIONS))``. Only ``fire`` with an
+    empty magazine (a dry fire: -2, the observation unchanged) is void. A policy that prefers it
+    there fires again at the next decision, so argmax play never leaves; the recordings never reach
+    an empty magazine (the machine reloads first), so a clone has never seen the state.
+    """
+    void = np.zeros((*obs.shape[:-1], len(ACTIONS)), dtype=bool)
+    void[..., FIRE] = obs[..., -2] <= 0.0
+    return void
+
+
+def without_void(probs: np.ndarray, void: np.ndarray) -> np.ndarray:
+    """``probs`` (rows of action distributions) with the ``void`` actions' share given to the others.
+
+    Rows with no void action come back as they are (the same array when there is none); a row whose
+    whole mass was void gets a uniform distribution over its other actions.
+    """
+    if not void.any():
+        return probs
+    kept = np.where(void, 0.0, probs)
+    total = kept.sum(axis=-1, keepdims=True)
+    uniform = (~void) / np.maximum((~void).sum(axis=-1, keepdims=True), 1)
+    return np.where(total > 0, kept / np.where(total > 0, total, 1), uniform).astype(probs.dtype)
+
+
 # Bits of KillBoxEnv.last_events: what happened during the last decision.
 (
     EVENT_KILL,

@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from opfor.arena import ACTIONS, void_actions, without_void
 from opfor.policies.history import History
 from opfor.policies.networks import GPT2Base, KVCache
 from opfor.policies.run import Run
@@ -16,13 +17,20 @@ class PolicyAgent:
     ``deterministic`` takes the most probable action; otherwise actions are sampled from the
     policy's distribution with a generator seeded by ``seed``. ``last_action_probs`` holds the
     distribution of the last ``act`` (for inspection) and ``last_value`` its value estimate.
+
+    The agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an empty
+    magazine): its probability goes to the other actions, in proportion. A dry fire leaves the
+    observation as it was, so a policy that prefers it once prefers it until the episode ends (a
+    refined ``gpt2`` lost -1,777 in one such episode); ``dry_fire=True`` acts on the policy's
+    distribution as it is.
     """
 
-    def __init__(self, run: Run, deterministic: bool = True, seed: int = 0):
+    def __init__(self, run: Run, deterministic: bool = True, seed: int = 0, dry_fire: bool = False):
         self.run = run
         self.policy = run.policy
         self.deterministic = deterministic
         self.rng = np.random.default_rng(seed)
+        self.skip_void = not dry_fire and int(self.policy.action_space.n) == len(ACTIONS)
         self.history = History(run.frames, self.policy.observation_space.shape[1])
         self._started = False
         self.last_action_probs = np.zeros(int(self.policy.action_space.n))
@@ -52,6 +60,8 @@ class PolicyAgent:
             with self.policy.features_extractor.streaming(self.kv_cache):
                 logits, value = self.policy.logits_and_values(window)
         probs = torch.softmax(logits[0], -1).numpy().astype(np.float64)
+        if self.skip_void:
+            probs = without_void(probs, void_actions(obs))
         self.last_action_probs = probs
         self.last_value = float(value[0])
         if self.deterministic:

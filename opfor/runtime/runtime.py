@@ -45,7 +45,9 @@ class PolicyRuntime:
     of kill-box observations) computes the first layer from the window's non-type values and its
     rays' type changes (:mod:`opfor.runtime.factored`): the same actions, faster for ``mlp-fs``.
     :attr:`factored` says whether it is on, :attr:`full_frames` how many frames needed the whole
-    graph (an observation not of the kill-box form in a window).
+    graph (an observation not of the kill-box form in a window). As :class:`opfor.policies.PolicyAgent`
+    does, an agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an
+    empty magazine) unless ``dry_fire=True``; :attr:`probs` is then the distribution acted on.
     """
 
     def __init__(
@@ -58,6 +60,7 @@ class PolicyRuntime:
         cached: bool = True,
         factored: bool = True,
         values: bool = False,
+        dry_fire: bool = False,
     ):
         path = Path(path)
         if max_agents < 1:
@@ -74,6 +77,9 @@ class PolicyRuntime:
         self.obs_dim = int(meta["opfor.obs_dim"])
         self.action_names: tuple[str, ...] = tuple(json.loads(meta["opfor.actions"]))
         self.policy_kind: str = json.loads(meta["opfor.policy"])["kind"]
+        from opfor.arena import ACTIONS
+
+        self._skip_void = not dry_fire and self.action_names == ACTIONS
         self.cached = bool(cached and meta.get("opfor.step"))
         self._active = np.zeros(max_agents, np.bool_)
         self._free = list(range(max_agents - 1, -1, -1))
@@ -192,6 +198,16 @@ class PolicyRuntime:
         if n > 1 and len(np.unique(ids)) != n:
             raise ValueError("an agent is listed twice in one act(); one decision per agent per call")
         actions = self._step(ids, obs) if self.cached else self._window(ids, obs)
+        if self._skip_void:
+            from opfor.arena import void_actions, without_void
+
+            void = void_actions(obs)
+            if void.any():
+                rows = np.flatnonzero(void.any(axis=1))
+                self.probs = np.array(self.probs)  # onnxruntime's output may be read-only
+                self.probs[rows] = without_void(self.probs[rows], void[rows])
+                actions = np.array(actions)
+                actions[rows] = self.probs[rows].argmax(axis=1)
         if rng is None:
             return actions
         # Inverse-CDF sampling of each row's distribution, all rows at once.
