@@ -136,6 +136,63 @@ def test_the_q_filter_keeps_the_expert_rows_the_critic_rates_above_the_actor_onl
     assert model.losses(batch, online=True)["bc"].item() == pytest.approx(eased, rel=1e-5)
     model.num_timesteps = 100
     assert model.losses(batch, online=True)["bc"].item() == pytest.approx(hand.item(), rel=1e-5)
+    # after a critic warm-up the easing starts where the warm-up ends
+    model.critic_warmup, model.num_timesteps = 50, 75
+    assert model.losses(batch, online=True)["bc"].item() == pytest.approx(eased, rel=1e-5)
+
+
+def test_the_independent_q_filter_judges_with_the_critic_the_actor_does_not_climb():
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        pendulum_demos(1),
+        seed=5,
+        n_critics=2,
+        q_filter=True,
+        q_filter_independent=True,
+        **TINY,
+    )
+    batch = model.table.batch(np.arange(8))  # expert rows only
+    obs, act = batch.observations, batch.actions
+    with th.no_grad():
+        pi = model.actor(obs)
+        keep = model.critic(obs, act)[1] > model.critic(obs, pi)[1]
+        first = model.critic(obs, act)[0] > model.critic(obs, pi)[0]
+    assert not th.equal(keep, first)  # this seed's two critics disagree on some rows
+    hand = (((pi - act) ** 2) * keep).mean()
+    assert model.losses(batch, online=True)["bc"].item() == pytest.approx(hand.item(), rel=1e-5)
+    with pytest.raises(ValueError, match="n_critics"):
+        CoL("MlpPolicy", gym.make("Pendulum-v1"), pendulum_demos(1), q_filter_independent=True, **TINY)
+
+
+def test_a_critic_warmup_keeps_the_pretrained_actor_while_the_critic_and_targets_learn():
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        pendulum_demos(1),
+        seed=4,
+        critic_warmup=200,
+        learning_starts=50,
+        train_freq=50,
+        gradient_steps=5,
+        **{**TINY, "pretrain_steps": 20},
+    )
+
+    def snapshot(module: th.nn.Module) -> list[th.Tensor]:
+        return [p.detach().clone() for p in module.parameters()]
+
+    def moved(before: list[th.Tensor], module: th.nn.Module) -> bool:
+        return any(not th.equal(b, p) for b, p in zip(before, module.parameters(), strict=True))
+
+    model.learn(0)  # pre-training only
+    actor, actor_target = snapshot(model.actor), snapshot(model.actor_target)
+    critic, critic_target = snapshot(model.critic), snapshot(model.critic_target)
+    model.learn(200, reset_num_timesteps=False)
+    assert model._n_updates > 0 and not moved(actor, model.actor)
+    assert moved(critic, model.critic) and moved(critic_target, model.critic_target)
+    assert moved(actor_target, model.actor_target)  # it follows the (fixed) actor, as every step does
+    model.learn(100, reset_num_timesteps=False)
+    assert moved(actor, model.actor)
 
 
 def test_sum_tree_samples_in_proportion_to_priority():

@@ -111,7 +111,13 @@ class CoL(DemoOffPolicyAlgorithm):
     :param q_filter: online, the BC loss keeps only the expert rows where the critic rates the
         expert's action above the actor's, Q(s, a) > Q(s, π(s)) (Nair et al. 2018's Q-filter)
     :param q_filter_warmup: environment steps after pre-training over which the filtered rows'
-        BC weight falls linearly from 1 to 0 (0: the filter acts at once)
+        BC weight falls linearly from 1 to 0 (0: the filter acts at once); it starts after ``critic_warmup``
+    :param q_filter_independent: judge the filter with the last critic, which the actor's Q term
+        does not climb (needs ``n_critics`` ≥ 2), instead of the first, which it does
+    :param q_filter_margin: the actor's action must beat the expert's by this share of the rows'
+        mean |Q(s, a)| before the BC loss lets go of a row (0: any margin, Nair et al.'s filter)
+    :param critic_warmup: environment steps after pre-training in which only the critic learns: the
+        actor stays the pre-trained one until the critic has seen its own states (0: none)
     """
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": CoLPolicy}
@@ -156,6 +162,9 @@ class CoL(DemoOffPolicyAlgorithm):
         random_warmup: bool = False,
         q_filter: bool = False,
         q_filter_warmup: int = 0,
+        q_filter_independent: bool = False,
+        q_filter_margin: float = 0.0,
+        critic_warmup: int = 0,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -207,6 +216,8 @@ class CoL(DemoOffPolicyAlgorithm):
         self.per_expert_bonus = per_expert_bonus
         self.random_warmup = random_warmup
         self.q_filter, self.q_filter_warmup = q_filter, q_filter_warmup
+        self.q_filter_independent, self.q_filter_margin = q_filter_independent, q_filter_margin
+        self.critic_warmup = critic_warmup
         self.pretrained_updates = 0  # pre-training updates done (a resumed run does not redo them)
         self._init_memories()
         self._demonstrations = demonstrations
@@ -217,6 +228,8 @@ class CoL(DemoOffPolicyAlgorithm):
     def _setup_model(self) -> None:
         if not 0.0 <= self.expert_fraction <= 1.0:
             raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        if self.q_filter_independent and self.n_critics < 2:
+            raise ValueError("q_filter_independent judges with a second critic: it needs n_critics >= 2")
         super()._setup_model()
         self.actor = self.policy.actor
         self.actor_target = self.policy.actor_target
@@ -302,10 +315,20 @@ class CoL(DemoOffPolicyAlgorithm):
                 sq = (pi[rows] - act[rows]) ** 2
                 if self.q_filter and online and q_pi is not None:
                     # Imitate the expert only where the critic rates its action above the actor's.
-                    keep = (qs[0][rows].detach() > q_pi[rows].detach()).to(sq.dtype)
+                    judge = -1 if self.q_filter_independent else 0
+                    q_expert = qs[judge][rows].detach()
+                    if self.q_filter_independent:
+                        # The actor climbs the first critic, so it rates pi(s) high by construction.
+                        with th.no_grad():
+                            q_actor = self.critic(obs[rows], pi[rows])[-1]
+                    else:
+                        q_actor = q_pi[rows].detach()
+                    margin = self.q_filter_margin * q_expert.abs().mean()
+                    keep = (q_expert + margin > q_actor).to(sq.dtype)
                     out["q_filter_kept"] = keep.mean()
                     # A critic fresh from pre-training has seen only expert actions: ease the filter in.
-                    rest = 1.0 - self.num_timesteps / self.q_filter_warmup if self.q_filter_warmup else 0.0
+                    eased = self.num_timesteps - self.critic_warmup
+                    rest = 1.0 - eased / self.q_filter_warmup if self.q_filter_warmup else 0.0
                     if rest > 0:
                         keep = keep + (1.0 - keep) * rest
                     sq = sq * keep
@@ -329,8 +352,14 @@ class CoL(DemoOffPolicyAlgorithm):
         return out
 
     def _update(
-        self, batch: Batch, update_actor: bool, bc_only: bool = False, online: bool = False
+        self,
+        batch: Batch,
+        update_actor: bool,
+        bc_only: bool = False,
+        online: bool = False,
+        update_targets: bool | None = None,
     ) -> dict[str, th.Tensor]:
+        """One step of both optimisers; the targets follow if ``update_targets`` (default: with the actor)."""
         terms = self.losses(batch, update_actor, bc_only, online)
         self.actor.optimizer.zero_grad(set_to_none=True)
         self.critic.optimizer.zero_grad(set_to_none=True)
@@ -339,9 +368,9 @@ class CoL(DemoOffPolicyAlgorithm):
             self.critic.optimizer.step()
         if update_actor:
             self.actor.optimizer.step()
-            if not bc_only:
-                with th.no_grad():
-                    th._foreach_lerp_(self._targets, self._online, self.tau)
+        if (update_actor if update_targets is None else update_targets) and not bc_only:
+            with th.no_grad():
+                th._foreach_lerp_(self._targets, self._online, self.tau)
         return terms
 
     def _next_batch(self, batch_size: int, expert_only: bool) -> Batch:
@@ -376,7 +405,10 @@ class CoL(DemoOffPolicyAlgorithm):
         for _ in range(gradient_steps):
             self._n_updates += 1
             batch = self._next_batch(batch_size, expert_only=False)
-            terms = self._update(batch, update_actor=self._n_updates % self.policy_delay == 0, online=True)
+            # The targets move on the actor's schedule (TD3's delay) also while the actor waits.
+            tick = self._n_updates % self.policy_delay == 0
+            learn_actor = tick and self.num_timesteps > self.critic_warmup
+            terms = self._update(batch, update_actor=learn_actor, online=True, update_targets=tick)
             if self.prioritized:
                 self._update_priorities(batch, terms["td"])
             self._accumulate(sums, terms)
