@@ -243,6 +243,9 @@ def test_a_tasks_own_defaults_sit_between_cols_and_the_methods_and_users(monkeyp
     # The shipped tasks: the kill-box trains without the Q-filter, the lander tasks with it.
     assert method_settings(METHODS["col"], task="killbox-continuous")["q_filter"] is False
     assert all(method_settings(METHODS["col"], task=t)["q_filter"] for t in ("lunar-dense", "lunar-sparse"))
+    sparse, dense = (method_settings(METHODS["col"], task=t) for t in ("lunar-sparse", "lunar-dense"))
+    assert sparse["q_filter_margin"] == 0.1 and sparse["q_filter_independent"] is True
+    assert "q_filter_margin" not in dense  # the dense task keeps Nair et al.'s filter
     assert method_settings(METHODS["col-bc"], task=task.name)["lambda_bc"] == 0.0  # the method wins
     assert method_settings(METHODS["col"], {"gamma": 0.95}, task=task.name)["gamma"] == 0.95  # --set wins
     assert "gamma" not in method_settings(METHODS["td3+bc"], task=task.name)

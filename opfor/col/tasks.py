@@ -69,6 +69,14 @@ TASKS: dict[str, Task] = {
             "LunarLanderContinuous-v3",
             sparse=True,
             doc="LunarLanderContinuous-v3, the episode's summed reward at its last step only",
+            # With the reward at the last step only, the critic is not ready when the Q-filter reaches
+            # full strength: it rated the actor above the expert on 80% of the expert rows, the filter
+            # let go of the BC loss and the hand-over collapsed (reported seeds 4-6: 199-228 pre-trained,
+            # -21 to 46 at 20k). A margin of 10% of mean |Q| before BC lets go of a row, the filter
+            # judged by the critic the actor does not climb: tuning seed 101 pre-trained 204.7, then
+            # 179.9-203.2 over 5k-35k and 213.9-230.5 at 40k-50k; seed 102 227.6, then 231.3-249.5 over
+            # 5k-50k (every other lever tried collapsed on seed 101: docs/results.md).
+            col_settings={"q_filter_independent": True, "q_filter_margin": 0.1},
         ),
         Task(
             "killbox-continuous",
