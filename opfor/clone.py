@@ -403,13 +403,16 @@ def clone(
     on_epoch: EpochHook | None = None,
     init: OpforPolicy | None = None,
     repeats: np.ndarray | None = None,
+    extra_rows: np.ndarray | None = None,
     threads: int | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
 
     ``init`` starts from that policy's weights instead of fresh ones (a DAgger refit);
     ``repeats`` (one count per train episode, in ``dataset.train_episodes`` order) trains on each
-    episode's steps that many times an epoch (a DAgger refit weighting its rounds; default once).
+    episode's steps that many times an epoch (a DAgger refit weighting its rounds; default once);
+    ``extra_rows`` (global rows of train steps, a row listed k times trained on k more times an
+    epoch) weights single steps (a DAgger refit's owed steps).
     ``threads``: torch's CPU threads (default one, see :mod:`opfor.threads`; 0: every core).
     """
     use_torch_threads(threads)
@@ -436,6 +439,8 @@ def clone(
     source = WindowSource(dataset, policy_cfg.frames, cfg.gamma)
     train_episodes = dataset.train_episodes if repeats is None else np.repeat(dataset.train_episodes, repeats)
     train_rows = source.rows(train_episodes)
+    if extra_rows is not None and len(extra_rows):
+        train_rows = np.concatenate([train_rows, np.asarray(extra_rows, np.int64)])
     test_rows = source.rows(dataset.test_episodes)
     sequence = policy_cfg.kind == "gpt2"
     per_epoch = _batches_per_epoch(source, train_rows, sequence, cfg)

@@ -87,6 +87,13 @@ class DaggerConfig:
     weight: int = field(
         1, "each step of a round is trained on this many times per refit epoch (the recording's once)", min=1
     )
+    focus: int = field(
+        1,
+        "each owed step of a round (labelled with its state's on_enter action after the policy left "
+        "the state's activity: the reload after a stray step back; --dagger-labels owed or resync) "
+        "is trained on this many times per refit epoch",
+        min=1,
+    )
     actions: str = field(
         "both",
         "how the policy acts in the rounds: argmax (its most probable action), sampled, or both "
@@ -290,6 +297,29 @@ def round_repeats(dataset: Dataset, weight: int) -> np.ndarray:
     return np.where(in_round[shard_of], weight, 1)
 
 
+def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
+    """Global rows of the rounds' owed steps: the on_enter action, the state the same as the step before.
+
+    At an entry the state changes with the step; a label that repeats the entry action inside the
+    state is one the policy owes after leaving the state's activity (``labels="owed"``).
+    """
+    if not isinstance(behavior, StateMachine):
+        return np.zeros(0, np.int64)
+    on_enter = np.array([-1 if s.on_enter is None else s.on_enter for s in behavior.states], np.int64)
+    rows = []
+    for k, entry in enumerate(dataset.meta["shards"]):
+        if not entry.get("dagger_round"):
+            continue
+        shard = dataset.shards[k]
+        actions, labels = np.asarray(shard.actions, np.int64), np.asarray(shard.label, np.int64)
+        steps = np.asarray(shard.step, np.int64)
+        owed = (actions == on_enter[labels]) & (steps > 0)
+        owed[1:] &= labels[1:] == labels[:-1]
+        owed[0] = False
+        rows.append(dataset.offsets[k] + np.flatnonzero(owed))
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
 def remove_unlisted_rounds(path: Path) -> None:
     """Delete round shards a killed run wrote but never listed in ``meta.json``."""
     listed = {s["name"] for s in read_meta(path)["shards"]}
@@ -377,6 +407,11 @@ def dagger_clone(
             f"recorded with a {behavior.kind}",
             hint="use --dagger-labels shadow",
         )
+    if dagger.focus > 1 and dagger.labels == "shadow":
+        raise OpforError(
+            "--dagger-focus weights the steps owed labels ask for; shadow labels owe nothing",
+            hint="add --dagger-labels owed (or resync)",
+        )
     arena = arena or ds.arena
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
     work = out / WORK
@@ -409,6 +444,7 @@ def dagger_clone(
                 progress=progress,
                 init=prev.policy if prev is not None else None,
                 repeats=round_repeats(ds, dagger.weight) if fit > 0 else None,
+                extra_rows=np.repeat(owed_rows(ds, behavior), dagger.focus - 1) if fit > 0 else None,
                 threads=threads,
             )
         if len(state["fits"]) <= fit:

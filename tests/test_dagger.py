@@ -238,6 +238,34 @@ def test_owed_labels_ask_for_the_reload_again_after_the_policy_left_advance(spar
         assert executed[t - 1] not in (state.on_enter, state.action)
 
 
+def test_focus_weights_exactly_the_owed_steps_of_the_rounds(sparse, tmp_path, capsys):
+    from opfor.clone import WindowSource, epoch_batches
+    from opfor.dagger import add_round, owed_rows
+
+    behavior, rounds, _ = _labelled_rounds(sparse, 3, "shadow", "owed")
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    assert len(owed_rows(before, behavior)) == 0  # the recording owes nothing
+    add_round(path, rounds["owed"], {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
+    ds = load_dataset(path)
+    rows = owed_rows(ds, behavior)
+    # The owed steps are where owed labels part from the plain shadow's (a reload asked for again).
+    differ = np.flatnonzero(rounds["shadow"].columns["actions"] != rounds["owed"].columns["actions"])
+    assert len(differ) > 0
+    np.testing.assert_array_equal(rows, before.num_steps + differ)
+    # Focus k trains each owed step k times an epoch, every other step once.
+    source = WindowSource(ds, 4, 0.99)
+    train = source.rows(ds.train_episodes)
+    batches = epoch_batches(source, np.r_[train, np.repeat(rows, 2)], False, 256, np.random.default_rng(0))
+    seen = np.bincount(np.concatenate([b.rows[b.mask.numpy()] for b in batches]), minlength=ds.num_steps)
+    expected = np.bincount(train, minlength=ds.num_steps)
+    expected[rows] += 2
+    np.testing.assert_array_equal(seen, expected)
+    args = ["clone", str(path), "--out", str(tmp_path / "o"), "--dagger", "1", "--dagger-focus", "3"]
+    assert main(args) == 1
+    assert "shadow labels owe nothing" in capsys.readouterr().err
+
+
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
     m = _tool("memoryless_aliases").alias_counts(str(sparse.dataset))
     ds = load_dataset(sparse.dataset)
