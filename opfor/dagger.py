@@ -14,7 +14,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
 2. label every visited step with the behavior's action and state;
 3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
-4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate.
+4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
+   (a round's steps ``dagger.weight`` times an epoch, its owed steps, :func:`owed_rows`,
+   ``dagger.focus`` times).
 
 The run is the fit with the highest closed-loop agreement (``dagger.keep``; ``last``: the last
 fit): a refit on a grown dataset can be worse than the one before it (measured at the tutorial's
