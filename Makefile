@@ -28,11 +28,12 @@ demo: $(STAMP)
 	$(BIN)/opfor run behaviors/killbox_fsm.yaml --episodes 5 --seed 0
 	rm -rf $(DEMO)
 	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 400000 --workers 2
-	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 3
+	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 3 \
+		--dagger 1 --dagger-episodes 30 --dagger-epochs 2
 	# PPO under the reload-on-forward constraint (docs/refinement.md); exit 3 would mean that no
 	# evaluation point kept the rule: the run is written anyway and the demo goes on.
 	$(BIN)/opfor refine $(DEMO)/clone --out $(DEMO)/refined --steps 30000 --retain 'reload-on-forward>=0.95' \
-		--bc-strength 0.5 --eval-every 10000 --eval-episodes 20 --final-episodes 10 || [ $$? -eq 3 ]
+		--bc-strength 0.5 --eval-every 10000 --eval-episodes 50 --final-episodes 10 || [ $$? -eq 3 ]
 	$(BIN)/opfor inspect behaviors/killbox_fsm.yaml --compare $(DEMO)/refined --episodes 1 --out $(DEMO)/compare.rrd
 	# exit 3 means a retention rule failed: the report says which, and the table below shows it.
 	$(BIN)/opfor retention $(DEMO)/refined --behavior behaviors/killbox_fsm.yaml --against $(DEMO)/clone \

@@ -190,7 +190,12 @@ def test_a_requirement_never_triggered_is_not_met(tiny, tmp_path):
     assert verdicts["idle-reloads"]["triggers"] == 0 and verdicts["idle-reloads"]["passed"] is False
 
 
-def test_critic_warmup_trains_only_the_value_head(tiny, tmp_path):
+def test_critic_warmup_trains_only_the_value_head(tiny, tmp_path, monkeypatch):
+    from opfor.refinement.evaluation import Evaluator
+
+    played = []
+    evaluate = Evaluator.__call__
+    monkeypatch.setattr(Evaluator, "__call__", lambda e, *a: played.append(e.seed) or evaluate(e, *a))
     run = refine(
         tiny.good,
         tmp_path / "r",
@@ -206,6 +211,10 @@ def test_critic_warmup_trains_only_the_value_head(tiny, tmp_path):
             continue
         assert torch.equal(before[key], after[key]), f"{key} changed during the critic warm-up"
     assert any(not torch.equal(before[k], after[k]) for k in value_head)
+    # The policy acted alike at both points (0 and 2048), so the second reuses the first's rollouts.
+    points = run.metrics["evaluations"]
+    assert [p["steps"] for p in points] == [0, 2048] and points[0]["summary"] == points[1]["summary"]
+    assert played.count(quick().eval.seed) == 1, played
 
 
 def test_bc_regulariser_pulls_towards_the_dataset(tiny):

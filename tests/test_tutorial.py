@@ -25,7 +25,7 @@ TUTORIAL = (ROOT / "docs" / "tutorial.md").read_text()
 
 # option -> the value it takes in the reduced run of a learning step
 REDUCED = {
-    "clone": {"--epochs": "1"},
+    "clone": {"--epochs": "1", "--dagger-episodes": "2", "--dagger-epochs": "1"},
     "refine": {"--steps": "1024", "--eval-every": "1024", "--eval-episodes": "1", "--final-episodes": "1"},
     "eval": {"--episodes": "2"},
     "retention": {"--episodes": "2"},
@@ -33,7 +33,7 @@ REDUCED = {
 }
 REDUCED_EXTRA = {
     # a small network: the step is checked to run as written, not to learn
-    "clone": ["--frames", "4", "--hidden", "32", "--head-hidden", "32"],
+    "clone": ["--frames", "4", "--hidden", "32", "--head-hidden", "32", "--dagger-eval-episodes", "2"],
     "refine": ["--envs", "2", "--n-steps", "256", "--critic-warmup-steps", "0"],
 }
 

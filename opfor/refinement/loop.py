@@ -166,7 +166,13 @@ class Refinement:
     def evaluate(self) -> EvalPoint:
         """Evaluate the current policy, keep its weights if the gate may choose it, log it."""
         model, t = self.model, self.model.num_timesteps
-        summary, rules = self.evaluator(model.policy, self.out)
+        last = self.points[-1] if self.points else None
+        if last is not None and t <= model.critic_warmup_steps:
+            # Every update so far trained the value head alone, so the policy acts as it did at the
+            # last point, on the same seeds: its figures are those, and the rollouts are saved.
+            summary, rules = dict(last.summary), {name: dict(r) for name, r in last.rules.items()}
+        else:
+            summary, rules = self.evaluator(model.policy, self.out)
         strength = model.bc.strength(t) if model.bc is not None else 0.0
         constraint = model.constraint.report() if model.constraint is not None else {}
         point = EvalPoint(t, summary, rules, strength, self.seconds(), constraint=constraint)
