@@ -14,7 +14,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
 2. label every visited step with the behavior's action and state;
 3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
-4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate.
+4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
+   (a round's steps ``dagger.weight`` times an epoch, its owed steps, :func:`owed_rows`,
+   ``dagger.focus`` times).
 
 The run is the fit with the highest closed-loop agreement (``dagger.keep``; ``last``: the last
 fit): a refit on a grown dataset can be worse than the one before it (measured at the tutorial's
@@ -86,6 +88,13 @@ class DaggerConfig:
     lr: float = field(0.0, "peak learning rate of the refits (0: the clone's --lr)", min=0.0)
     weight: int = field(
         1, "each step of a round is trained on this many times per refit epoch (the recording's once)", min=1
+    )
+    focus: int = field(
+        1,
+        "each owed step of a round (labelled with its state's on_enter action after the policy left "
+        "the state's activity: the reload after a stray step back; --dagger-labels owed or resync) "
+        "is trained on this many times per refit epoch",
+        min=1,
     )
     actions: str = field(
         "both",
@@ -290,6 +299,29 @@ def round_repeats(dataset: Dataset, weight: int) -> np.ndarray:
     return np.where(in_round[shard_of], weight, 1)
 
 
+def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
+    """Global rows of the rounds' owed steps: the on_enter action, the state the same as the step before.
+
+    At an entry the state changes with the step; a label that repeats the entry action inside the
+    state is one the policy owes after leaving the state's activity (``labels="owed"``).
+    """
+    if not isinstance(behavior, StateMachine):
+        return np.zeros(0, np.int64)
+    on_enter = np.array([-1 if s.on_enter is None else s.on_enter for s in behavior.states], np.int64)
+    rows = []
+    for k, entry in enumerate(dataset.meta["shards"]):
+        if not entry.get("dagger_round"):
+            continue
+        shard = dataset.shards[k]
+        actions, labels = np.asarray(shard.actions, np.int64), np.asarray(shard.label, np.int64)
+        steps = np.asarray(shard.step, np.int64)
+        owed = (actions == on_enter[labels]) & (steps > 0)
+        owed[1:] &= labels[1:] == labels[:-1]
+        owed[0] = False
+        rows.append(dataset.offsets[k] + np.flatnonzero(owed))
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
 def remove_unlisted_rounds(path: Path) -> None:
     """Delete round shards a killed run wrote but never listed in ``meta.json``."""
     listed = {s["name"] for s in read_meta(path)["shards"]}
@@ -377,6 +409,11 @@ def dagger_clone(
             f"recorded with a {behavior.kind}",
             hint="use --dagger-labels shadow",
         )
+    if dagger.focus > 1 and dagger.labels == "shadow":
+        raise OpforError(
+            "--dagger-focus weights the steps owed labels ask for; shadow labels owe nothing",
+            hint="add --dagger-labels owed (or resync)",
+        )
     arena = arena or ds.arena
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
     work = out / WORK
@@ -409,6 +446,7 @@ def dagger_clone(
                 progress=progress,
                 init=prev.policy if prev is not None else None,
                 repeats=round_repeats(ds, dagger.weight) if fit > 0 else None,
+                extra_rows=np.repeat(owed_rows(ds, behavior), dagger.focus - 1) if fit > 0 else None,
                 threads=threads,
             )
         if len(state["fits"]) <= fit:
