@@ -70,6 +70,56 @@ def test_combined_loss_matches_a_hand_computation():
         assert th.allclose(p.grad, g, atol=1e-6)
 
 
+def test_nstep_returns_follow_each_trajectory_to_its_end_within_its_memory():
+    t = TransitionTable(obs_dim=1, act_dim=1, buffer_size=6, expert_capacity=6)
+    # One demonstration episode of 3 steps (the last terminal), rewards 1, 2, 3.
+    t.add_demonstrations([[0], [1], [2]], np.zeros((3, 1)), [1, 2, 3], [[1], [2], [3]], [0, 0, 1])
+    # Interventions: two consecutive steps, a hand-back, one more step.
+    for o, r in ((10, 5), (11, 6), (20, 7)):
+        t.add_expert([[o]], [[0]], [r], [[o + 1]], [0])
+    # Agent: an episode cut by its time limit after 3 steps (100-102), then one from 200 on; the
+    # ring of 6 rows keeps t2..t7, the two newest (t6, t7) in the rows of the two oldest.
+    for i, o in enumerate((100, 101, 102, 200, 201, 202, 203, 204)):
+        t.add_agent([[o]], [[0]], [i + 1], [[o + 1]], [0])
+    a = t.expert_capacity
+    rows = np.array([0, 1, 2, 3, 5, a + 5, a, a + 1, a + 2])  # demo 0-2, interventions, t5 t6 t7 t2
+    ns = t.nstep(rows, 3, 0.5)
+    assert ns.rewards.ravel().tolist() == [2.75, 3.5, 3.0, 8.0, 7.0, 11.5, 11.0, 8.0, 3.0]
+    assert ns.next_observations.ravel().tolist() == [3, 3, 3, 12, 21, 205, 205, 205, 103]
+    assert ns.terminated.ravel().tolist() == [1, 1, 1, 0, 0, 0, 0, 0, 0]
+    assert ns.discounts.ravel().tolist() == [0.125, 0.25, 0.5, 0.25, 0.5, 0.125, 0.25, 0.5, 0.5]
+    # A fourth intervention step continues the third and overwrites the oldest intervention row.
+    t.add_expert([[21]], [[0]], [8], [[22]], [0])
+    ns = t.nstep(np.array([5, 3]), 3, 0.5)
+    assert ns.rewards.ravel().tolist() == [11.0, 8.0] and ns.next_observations.ravel().tolist() == [22, 22]
+
+
+def test_the_nstep_loss_matches_a_hand_computation_and_joins_the_critics_loss():
+    model = CoL("MlpPolicy", gym.make("Pendulum-v1"), pendulum_demos(1), seed=3, **TINY)
+    assert model._next_batch(8, expert_only=True).nstep is None  # n_step 1: the paper's loss
+    model.n_step, model.lambda_qn, model.lambda_q = 4, 0.6, 0.9
+    assert model._next_batch(8, expert_only=True).nstep is not None
+    t = model.table
+    idx = np.array([0, 5, 190, 198, 199])  # 199 ends the episode: its chain is itself
+    batch = t.batch(idx)._replace(nstep=t.nstep(idx, 4, model.gamma))
+    got = model.losses(batch)
+    ns = batch.nstep
+    obs, act, nxt = batch.observations, batch.actions, batch.next_observations
+    q_net, q_net_t = _linears(model.critic), _linears(model.critic_target)
+    actor_t = _linears(model.actor_target)
+    y_n = ns.rewards + (1 - ns.terminated) * ns.discounts * _mlp(
+        th.cat([ns.next_observations, _mlp(ns.next_observations, actor_t, squash=True)], 1), q_net_t
+    )
+    q = _mlp(th.cat([obs, act], 1), q_net)
+    hand_qn = ((q - y_n) ** 2).mean()
+    assert got["qn"].item() == pytest.approx(hand_qn.item(), rel=1e-5)
+    first_four = t.rows[0:4, t.cols["rew"]].ravel()  # row 0's trajectory: rows 0-3
+    assert ns.rewards[0].item() == pytest.approx(float(first_four @ 0.99 ** np.arange(4)), rel=1e-5)
+    critic = 0.9 * got["q"] + 0.6 * hand_qn + model.lambda_l2 * got["l2_critic"]
+    assert got["critic"].item() == pytest.approx(critic.item(), rel=1e-5)
+    assert ns.discounts[-1].item() == pytest.approx(0.99) and nxt.shape == ns.next_observations.shape
+
+
 def _marked_table(n_expert: int = 10, n_agent: int = 50) -> TransitionTable:
     """Expert rows have reward 1, agent rows reward 0, and actions that tell them apart."""
     t = TransitionTable(obs_dim=2, act_dim=1, buffer_size=40, expert_capacity=n_expert + 5)

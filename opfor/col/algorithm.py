@@ -8,6 +8,10 @@ The combined loss of the paper, on a batch whose first ``n_e`` rows come from th
     L_Q1  = mean over the batch of (Q(s, a) − y)²,  y = r + γ·(1 − terminated)·Q'(s', π'(s'))
     L2(θ) = ½·Σ w² over the weight matrices (TensorFlow's l2_loss, as in the authors' code)
 
+With ``n_step`` > 1 the critic also learns n-step returns, as DDPGfD (Vecerik et al. 2017) does:
+``+ λ_Qn·L_Qn``, L_Qn = mean of (Q(s, a) − y_n)², y_n = Σ_{j<k} γ^j r_{t+j} + γ^k·(1 − terminated)·
+Q'(s_{t+k}, π'(s_{t+k})) over the k ≤ n steps the trajectory has left (``lambda_q = 0``: n-step alone).
+
 The actor descends the terms that depend on it (L_BC, L_A, its L2) and the critic the others
 (L_Q1, its L2): L_A's gradient does not reach the critic, as in the authors' DDPG subclass. Both
 take one step from the same parameters, then the target networks move by Polyak averaging (τ).
@@ -93,6 +97,8 @@ class CoL(DemoOffPolicyAlgorithm):
     :param lambda_bc: weight of the BC loss (paper 1)
     :param lambda_a: weight of the actor's Q loss (paper 1)
     :param lambda_q: weight of the critic's 1-step TD loss (paper 1)
+    :param n_step: steps of the critic's n-step return (DDPGfD's L_Qn; 1: the paper's 1-step loss only)
+    :param lambda_qn: weight of the n-step TD loss when ``n_step`` > 1 (DDPGfD weighs it as the 1-step one)
     :param lambda_l2: weight of the L2 regularisation of both networks (paper 1e-5)
     :param pretrain_steps: updates on expert data before any rollout (paper 2e4)
     :param pretrain_loss: ``"combined"`` (the paper's) or ``"bc"`` (only L_BC, at weight 1: the BC baselines)
@@ -146,6 +152,8 @@ class CoL(DemoOffPolicyAlgorithm):
         lambda_a: float = 1.0,
         lambda_q: float = 1.0,
         lambda_l2: float = 1e-5,
+        n_step: int = 1,
+        lambda_qn: float = 1.0,
         pretrain_steps: int = 20_000,
         pretrain_loss: PretrainLoss = "combined",
         n_critics: int = 1,
@@ -207,6 +215,7 @@ class CoL(DemoOffPolicyAlgorithm):
             lambda_q,
             lambda_l2,
         )
+        self.n_step, self.lambda_qn = n_step, lambda_qn
         self.pretrain_steps, self.pretrain_loss = pretrain_steps, pretrain_loss
         self.n_critics, self.policy_delay = n_critics, policy_delay
         self.target_policy_noise, self.target_noise_clip = target_policy_noise, target_noise_clip
@@ -228,6 +237,8 @@ class CoL(DemoOffPolicyAlgorithm):
     def _setup_model(self) -> None:
         if not 0.0 <= self.expert_fraction <= 1.0:
             raise ValueError(f"expert_fraction must be in [0, 1], got {self.expert_fraction}")
+        if self.n_step < 1:
+            raise ValueError(f"n_step must be at least 1, got {self.n_step}")
         if self.q_filter_independent and self.n_critics < 2:
             raise ValueError("q_filter_independent judges with a second critic: it needs n_critics >= 2")
         super()._setup_model()
@@ -282,29 +293,26 @@ class CoL(DemoOffPolicyAlgorithm):
             out["q"] = out["l2_critic"] = zero
             critic_loss = zero
         else:
+            ns = batch.nstep
             with th.no_grad():
-                next_act = self.actor_target(batch.next_observations)
-                if self.target_policy_noise > 0:
-                    noise = th.randn_like(next_act) * self.target_policy_noise
-                    next_act = (
-                        next_act + noise.clamp(-self.target_noise_clip, self.target_noise_clip)
-                    ).clamp(-1, 1)
-                next_qs = self.critic_target(batch.next_observations, next_act)
-                next_q = (
-                    next_qs[0]
-                    if len(next_qs) == 1
-                    else th.min(th.cat(next_qs, dim=1), dim=1, keepdim=True)[0]
+                # One pass of the target networks for the 1-step and the n-step bootstrap states.
+                nxt = (
+                    batch.next_observations
+                    if ns is None
+                    else th.cat([batch.next_observations, ns.next_observations])
                 )
-                target = batch.rewards + (1.0 - batch.terminated) * self.gamma * next_q
+                next_q = self._target_q(nxt)
+                target = batch.rewards + (1.0 - batch.terminated) * self.gamma * next_q[: len(obs)]
+                if ns is not None:
+                    target_n = ns.rewards + (1.0 - ns.terminated) * ns.discounts * next_q[len(obs) :]
             qs = self.critic(obs, act)
-            tds = [q - target for q in qs]
-            if batch.weights is None:
-                out["q"] = sum((td * td).mean() for td in tds)  # type: ignore[assignment]
-            else:
-                out["q"] = sum((batch.weights * td * td).mean() for td in tds)  # type: ignore[assignment]
+            out["q"], tds = self._td_loss(qs, target, batch.weights)
             out["td"] = tds[0].detach()
             out["l2_critic"] = l2_of(self._critic_weights)
             critic_loss = self.lambda_q * out["q"] + self.lambda_l2 * out["l2_critic"]
+            if ns is not None:
+                out["qn"] = self._td_loss(qs, target_n, batch.weights)[0]
+                critic_loss = critic_loss + self.lambda_qn * out["qn"]
         actor_loss = zero
         if update_actor:
             pi = self.actor(obs)
@@ -351,6 +359,25 @@ class CoL(DemoOffPolicyAlgorithm):
         out["actor"], out["critic"] = actor_loss, critic_loss
         return out
 
+    def _target_q(self, next_obs: th.Tensor) -> th.Tensor:
+        """Q'(s', π'(s')) (TD3's smoothing noise on π'(s') if set; the minimum over the critics)."""
+        next_act = self.actor_target(next_obs)
+        if self.target_policy_noise > 0:
+            noise = th.randn_like(next_act) * self.target_policy_noise
+            next_act = (next_act + noise.clamp(-self.target_noise_clip, self.target_noise_clip)).clamp(-1, 1)
+        next_qs = self.critic_target(next_obs, next_act)
+        return next_qs[0] if len(next_qs) == 1 else th.min(th.cat(next_qs, dim=1), dim=1, keepdim=True)[0]
+
+    @staticmethod
+    def _td_loss(
+        qs: tuple[th.Tensor, ...], target: th.Tensor, weights: th.Tensor | None
+    ) -> tuple[th.Tensor, list[th.Tensor]]:
+        """Σ over the critics of the (importance-weighted) mean squared TD error, and the errors."""
+        tds = [q - target for q in qs]
+        if weights is None:
+            return sum((td * td).mean() for td in tds), tds  # type: ignore[return-value]
+        return sum((weights * td * td).mean() for td in tds), tds  # type: ignore[return-value]
+
     def _update(
         self,
         batch: Batch,
@@ -379,20 +406,27 @@ class CoL(DemoOffPolicyAlgorithm):
             progress = 1.0 - self._current_progress_remaining
             beta = self.per_beta0 + (1.0 - self.per_beta0) * progress
             idx, w = t.sample_prioritized(self._rng, batch_size, beta)
-            return t.batch(idx, w)
-        if expert_only:
-            return self.mixed_batch(batch_size, 0)
-        return self.mixed_batch(*t.split(round(self.expert_fraction * batch_size), batch_size))
+            batch = t.batch(idx, w)
+        elif expert_only:
+            batch = self.mixed_batch(batch_size, 0)
+        else:
+            batch = self.mixed_batch(*t.split(round(self.expert_fraction * batch_size), batch_size))
+        if self.n_step > 1:
+            assert batch.indices is not None
+            batch = batch._replace(nstep=t.nstep(batch.indices, self.n_step, self.gamma))
+        return batch
 
     def _record(self, sums: th.Tensor, n: int, prefix: str) -> None:
         values = (sums / max(n, 1)).tolist()
         for name, v in zip(
-            ("actor_loss", "critic_loss", "bc_loss", "q_loss", "actor_q_loss"), values, strict=True
+            ("actor_loss", "critic_loss", "bc_loss", "q_loss", "actor_q_loss", "q_n_loss"),
+            values,
+            strict=True,
         ):
             self.logger.record(f"{prefix}/{name}", v)
 
     def _accumulate(self, sums: th.Tensor, terms: dict[str, th.Tensor]) -> None:
-        keys = ("actor", "critic", "bc", "q", "a")
+        keys = ("actor", "critic", "bc", "q", "a", "qn")
         sums += th.stack([terms[k].detach() if k in terms else sums.new_zeros(()) for k in keys])
 
     def train(self, gradient_steps: int, batch_size: int = 512) -> None:
@@ -401,7 +435,7 @@ class CoL(DemoOffPolicyAlgorithm):
         if self.online_actor_lr is not None:
             for group in self.actor.optimizer.param_groups:
                 group["lr"] = self.online_actor_lr
-        sums = th.zeros(5)
+        sums = th.zeros(6)
         for _ in range(gradient_steps):
             self._n_updates += 1
             batch = self._next_batch(batch_size, expert_only=False)
@@ -438,7 +472,7 @@ class CoL(DemoOffPolicyAlgorithm):
             self.set_logger(configure(None, [""]))
         self.policy.set_training_mode(True)
         bc_only = self.pretrain_loss == "bc"
-        sums, n, logged, t0 = th.zeros(5), 0, 0, time.perf_counter()
+        sums, n, logged, t0 = th.zeros(6), 0, 0, time.perf_counter()
         while self.pretrained_updates < total:
             batch = self._next_batch(self.batch_size, expert_only=True)
             terms = self._update(batch, update_actor=True, bc_only=bc_only)

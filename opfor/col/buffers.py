@@ -11,6 +11,11 @@ Batches hold exactly ``round(expert_fraction * batch_size)`` expert rows (the pa
 or, with prioritised replay (``col+per``), rows drawn over both memories in proportion to their
 priority (:class:`SumTree`), with importance weights.
 
+For n-step returns (DDPGfD's), :meth:`TransitionTable.nstep` follows each sampled row's
+trajectory through the rows written after it in the same memory: the next row continues it only
+if its observation is exactly the row's next observation (a reset, a hand-back from an intervener,
+or the oldest row after the newest in a ring all break that) and the row did not end the episode.
+
 Actions are stored scaled to [-1, 1] (SB3's convention for its off-policy buffers).
 :class:`DemoReplayBuffer` is the SB3 ``ReplayBuffer`` that ``collect_rollouts`` fills.
 """
@@ -25,6 +30,15 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import ReplayBuffer
 
 
+class NStep(NamedTuple):
+    """What an n-step TD target needs of each row: y = rewards + discounts·(1 − terminated)·Q'(next)."""
+
+    rewards: th.Tensor  # (B, 1) Σ_{j<k} γ^j r_{t+j} over the k ≤ n steps the row's trajectory has left
+    next_observations: th.Tensor  # s_{t+k}
+    terminated: th.Tensor  # (B, 1) 1.0 where step t+k−1 ended the episode in a terminal state
+    discounts: th.Tensor  # (B, 1) γ^k
+
+
 class Batch(NamedTuple):
     """A training batch; the first ``n_expert`` rows come from the expert memory."""
 
@@ -36,6 +50,7 @@ class Batch(NamedTuple):
     n_expert: int
     weights: th.Tensor | None = None  # (B, 1) importance weights of prioritised replay
     indices: np.ndarray | None = None  # rows of the table, for priority updates
+    nstep: NStep | None = None  # the rows' n-step returns, where the critic learns from them
 
 
 class SumTree:
@@ -209,6 +224,36 @@ class TransitionTable:
             n_expert=int((idx < self.expert_capacity).sum()),
             weights=None if weights is None else th.from_numpy(weights).unsqueeze(1),
             indices=idx,
+        )
+
+    def nstep(self, idx: np.ndarray, n: int, gamma: float) -> NStep:
+        """The n-step returns of rows ``idx``: up to ``n`` steps of their trajectory, fewer at its end."""
+        demo, expert = idx < self.n_demos, idx < self.expert_capacity
+        # Each memory is a ring: its first row, its capacity and its next write position.
+        base = np.where(demo, 0, np.where(expert, self.n_demos, self.expert_capacity))
+        cap = np.where(
+            demo, self.n_demos, np.where(expert, self.expert_capacity - self.n_demos, self.buffer_size)
+        )
+        cap = np.maximum(cap, 1)
+        head = np.where(demo, 0, np.where(expert, self.expert_pos - self.n_demos, self.agent_pos))
+        pos = idx - base
+        written_after = (head - 1 - pos) % cap  # rows written after this one, still in its memory
+        j = np.arange(n)
+        block = self.rows[base[:, None] + (pos[:, None] + j) % cap[:, None]]  # (B, n, width)
+        c = self.cols
+        follows = np.all(block[:, 1:, c["obs"]] == block[:, :-1, c["next"]], axis=2)
+        follows &= block[:, :-1, c["term"].start] == 0.0
+        alive = j[None, :] <= written_after[:, None]
+        alive[:, 1:] &= follows
+        alive = np.logical_and.accumulate(alive, axis=1)
+        k = alive.sum(axis=1)  # >= 1: the row itself
+        rewards = (block[:, :, c["rew"].start] * alive * (gamma**j)).sum(axis=1, dtype=np.float32)
+        last = block[np.arange(len(idx)), k - 1]
+        return NStep(
+            rewards=th.from_numpy(rewards.astype(np.float32)).unsqueeze(1),
+            next_observations=th.from_numpy(np.ascontiguousarray(last[:, c["next"]])),
+            terminated=th.from_numpy(np.ascontiguousarray(last[:, c["term"]])),
+            discounts=th.from_numpy((gamma**k).astype(np.float32)).unsqueeze(1),
         )
 
     def update_priorities(self, idx: np.ndarray, priorities: np.ndarray) -> None:
