@@ -120,6 +120,23 @@ def test_the_nstep_loss_matches_a_hand_computation_and_joins_the_critics_loss():
     assert ns.discounts[-1].item() == pytest.approx(0.99) and nxt.shape == ns.next_observations.shape
 
 
+def test_training_with_nstep_returns_logs_their_loss_online():
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        pendulum_demos(1),
+        seed=5,
+        n_step=5,
+        learning_starts=50,
+        train_freq=50,
+        gradient_steps=5,
+        **{**TINY, "pretrain_steps": 10},
+    )
+    model.learn(150)
+    logged = model.logger.name_to_value
+    assert model._n_updates > 0 and logged["train/q_n_loss"] > 0 and logged["train/q_loss"] > 0
+
+
 def _marked_table(n_expert: int = 10, n_agent: int = 50) -> TransitionTable:
     """Expert rows have reward 1, agent rows reward 0, and actions that tell them apart."""
     t = TransitionTable(obs_dim=2, act_dim=1, buffer_size=40, expert_capacity=n_expert + 5)

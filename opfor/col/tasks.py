@@ -75,8 +75,13 @@ TASKS: dict[str, Task] = {
             # -21 to 46 at 20k). A margin of 10% of mean |Q| before BC lets go of a row, the filter
             # judged by the critic the actor does not climb: tuning seed 101 pre-trained 204.7, then
             # 179.9-203.2 over 5k-35k and 213.9-230.5 at 40k-50k; seed 102 227.6, then 231.3-249.5 over
-            # 5k-50k (every other lever tried collapsed on seed 101: docs/results.md).
-            col_settings={"q_filter_independent": True, "q_filter_margin": 0.1},
+            # 5k-50k (every other lever tried collapsed on seed 101: docs/results.md). On the test
+            # seeds the margin still dipped 50-85 under the pre-trained return. With 10-step returns
+            # in the critic's target beside the 1-step ones (DDPGfD's L_Qn), the sparse reward reaches
+            # the critic sooner: tuning seeds 100, 101, 102 held over 200k (lowest 190.1, 210.3, 208.6
+            # against floors of 188.8, 196.7, 178.3) and ended at 232.7, 250.4, 254.4; without the
+            # margin they dropped at 5k-25k (177.5 on 101, 143.6 on 102).
+            col_settings={"q_filter_independent": True, "q_filter_margin": 0.1, "n_step": 10},
         ),
         Task(
             "killbox-continuous",
