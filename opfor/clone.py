@@ -288,9 +288,17 @@ def epoch_batches(
 
 
 def batch_loss(
-    policy: OpforPolicy, batch: Batch, value_coef: float
+    policy: OpforPolicy,
+    batch: Batch,
+    value_coef: float,
+    rule_mass: tuple[np.ndarray, float] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions)."""
+    """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions).
+
+    ``rule_mass`` (per global row, the actions that break a rule there; a weight) adds, at the
+    rows where some action breaks one, weight * -log pi(the actions that break none), summed and
+    divided by the batch's labelled steps (a DAgger refit, :func:`opfor.dagger.rule_breaking`).
+    """
     # The base learns from the actions alone: the returns of a noisy reward are mostly
     # unpredictable, and their regression gradient, flowing into the base, cost accuracy.
     logits, values = policy.sequence_outputs(
@@ -301,7 +309,15 @@ def batch_loss(
     ce = F.cross_entropy(logits, actions)
     vf = F.mse_loss(values, returns)
     correct = (logits.argmax(-1) == actions).sum()
-    return ce + value_coef * vf, ce, vf, correct
+    loss = ce + value_coef * vf
+    if rule_mass is not None:
+        breaking = torch.from_numpy(rule_mass[0][batch.rows])[m]
+        risky = breaking.any(-1) & ~breaking.all(-1)
+        if risky.any():
+            z = logits[risky]
+            kept = torch.logsumexp(z.masked_fill(breaking[risky], float("-inf")), -1) - torch.logsumexp(z, -1)
+            loss = loss - rule_mass[1] * kept.sum() / len(actions)
+    return loss, ce, vf, correct
 
 
 @torch.inference_mode()
@@ -404,6 +420,7 @@ def clone(
     init: OpforPolicy | None = None,
     repeats: np.ndarray | None = None,
     extra_rows: np.ndarray | None = None,
+    rule_mass: tuple[np.ndarray, float] | None = None,
     threads: int | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
@@ -412,7 +429,8 @@ def clone(
     ``repeats`` (one count per train episode, in ``dataset.train_episodes`` order) trains on each
     episode's steps that many times an epoch (a DAgger refit weighting its rounds; default once);
     ``extra_rows`` (global rows of train steps, a row listed k times trained on k more times an
-    epoch) weights single steps (a DAgger refit's owed steps).
+    epoch) weights single steps (a DAgger refit's owed steps); ``rule_mass`` adds the rule-mass
+    loss of :func:`batch_loss` (a DAgger refit's ``--dagger-rule-loss``).
     ``threads``: torch's CPU threads (default one, see :mod:`opfor.threads`; 0: every core).
     """
     use_torch_threads(threads)
@@ -476,6 +494,7 @@ def clone(
                 on_batch=bar.batch_hook(f"epoch {epoch + 1}/{cfg.epochs}", per_epoch),
                 writer=writer,
                 global_step=epoch * per_epoch,
+                rule_mass=rule_mass,
             )
             train_seconds = time.perf_counter() - t0
             predicted = predict_actions(net, source, epoch_test_rows, cfg.eval_batch_size)
@@ -584,6 +603,7 @@ def train_epoch(
     on_batch: Callable[[int, float, float], None] | None = None,
     writer=None,
     global_step: int = 0,
+    rule_mass: tuple[np.ndarray, float] | None = None,
 ) -> dict[str, float]:
     """One pass of gradient steps over ``batches``; mean losses and running accuracy of the epoch."""
     policy.set_training_mode(True)
@@ -591,7 +611,7 @@ def train_epoch(
     ce_sum = vf_sum = 0.0
     step = global_step
     for batch in batches:
-        loss, ce, vf, hits = batch_loss(policy, batch, value_coef)
+        loss, ce, vf, hits = batch_loss(policy, batch, value_coef, rule_mass)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -16,7 +16,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
 4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
    (a round's steps ``dagger.weight`` times an epoch, its owed steps, :func:`owed_rows`,
-   ``dagger.focus`` times).
+   ``dagger.focus`` times; with ``dagger.rule_loss`` > 0, at every round decision where an action
+   would break one of the behavior's per-decision retention rules, the loss adds
+   ``rule_loss * -log pi(the actions that break none)``, :func:`rule_breaking`).
 
 The run is the fit with the highest closed-loop agreement (``dagger.keep``; ``last``: the last
 fit): a refit on a grown dataset can be worse than the one before it (measured at the tutorial's
@@ -50,8 +52,10 @@ from opfor.behavior import BUILDERS, Behavior
 from opfor.behavior.fsm import StateMachine
 from opfor.data import Dataset, load_dataset
 from opfor.data.store import (
+    COLUMNS,
     META,
     SHARDS,
+    Column,
     dataset_sha256,
     read_meta,
     return_stats,
@@ -64,10 +68,19 @@ from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
 LABELS = ("shadow", "owed", "resync")
-KEEP = ("best", "last")
+KEEP = ("best", "last", "rules")
 WORK = "dagger"
 STATE = "state.json"
 TMP = ".dagger-tmp"
+# A round's shards carry two columns more than a recording's: what the policy played, and at each
+# decision the actions that would have broken a rule there (the rule-mass loss reads them).
+ROUND_COLUMNS = (
+    *COLUMNS,
+    Column(
+        "taken", "int64", "step", "the action executed at the step (the policy's, or by beta the behavior's)"
+    ),
+    Column("breaking", "bool", "step", "per action: taking it at the step breaks a per-decision rule"),
+)
 
 
 @dataclass(frozen=True)
@@ -109,13 +122,22 @@ class DaggerConfig:
         "decision into a new state where the policy kept the old state's action is undone (the machine "
         "stays, one decision longer, and moves at the next), so its timers count the policy's steps",
     )
+    rule_loss: float = field(
+        0.0,
+        "weight of the rule-mass loss of the refits: at each round decision where an action would break "
+        "one of the behavior's per-decision retention rules (reload-on-forward: forward after anything "
+        "but forward or reload), -log of the probability the policy gives the actions that break none "
+        "(0: off)",
+        min=0.0,
+    )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
     eval_seed: int = field(1000, "seed of the closed-loop check's episodes (validation seeds)")
     keep: str = field(
         "best",
         "which fit becomes the run: best (the highest closed-loop agreement on the check's validation "
-        "episodes) or last",
+        "episodes), last, or rules (the check also samples the policy's actions in as many episodes: "
+        "the fit whose lowest retention rate there is highest, ties by agreement)",
     )
 
     def to_dict(self) -> dict[str, Any]:
@@ -184,9 +206,11 @@ def collect_round(
     the policy starts backing, as in the recording, instead of ending a step early.
     """
     from opfor.policies import PolicyAgent
+    from opfor.refinement.online import DecisionChecker
     from opfor.retention.check import shadow_of
 
     shadow = shadow_of(behavior)
+    checker = DecisionChecker(decision_rules(behavior), behavior)
     owed, resync = labels in ("owed", "resync"), labels == "resync"
     agents = {
         mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
@@ -197,13 +221,15 @@ def collect_round(
     env = KillBoxEnv(config=arena)
     read = env.percept_reader.read
     cols: dict[str, list] = {k: [] for k in ("obs", "actions", "rewards", "terminated", "truncated")}
-    cols |= {k: [] for k in ("episode", "step", "label", "events", "final_obs")}
+    cols |= {k: [] for k in ("episode", "step", "label", "events", "final_obs", "taken", "breaking")}
+    n_actions = int(env.action_space.n)
     rows, returns, agree = [], [], 0
     for k in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, k))
         agent = agents[modes[k % len(modes)]]
         shadow.reset()
         agent.reset()
+        checker.reset()
         start, total, t = len(cols["actions"]), 0.0, 0
         while True:
             percepts = read(obs)
@@ -213,6 +239,7 @@ def collect_round(
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
             label_index = shadow.label_index
+            breaking = breaking_actions(checker, n_actions, label_action, label_index, percepts)
             if (
                 resync
                 and shadow.state != before[0]
@@ -225,6 +252,7 @@ def collect_round(
                 if state.on_enter is not None and executed not in (state.on_enter, state.action):
                     shadow.owe_entry_action()
             next_obs, reward, terminated, truncated, _ = env.step(executed)
+            checker.record(executed, label_action, label_index, percepts, env.last_events, reward)
             for name, value in (
                 ("obs", obs),
                 ("actions", label_action),
@@ -235,6 +263,8 @@ def collect_round(
                 ("step", t),
                 ("label", label_index),
                 ("events", env.last_events),
+                ("taken", executed),
+                ("breaking", breaking),
             ):
                 cols[name].append(value)
             total += reward
@@ -247,6 +277,46 @@ def collect_round(
         returns.append(total)
     steps = len(cols["actions"])
     return RoundData({k: np.asarray(v) for k, v in cols.items()}, rows, agree / max(1, steps), returns)
+
+
+def breaking_actions(checker, n_actions: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
+    """Per action, whether taking it now breaks a rule of ``checker`` (a DecisionChecker).
+
+    :meth:`DecisionChecker.would_break` of every action at once: one trace whose episodes are the
+    kept decisions, each followed by one candidate, so each rule is evaluated once, not per action.
+    """
+    from opfor.evaluate import EpisodeResult
+    from opfor.retention.trace import Trace
+
+    if not checker.rules:
+        return np.zeros(n_actions, bool)
+    rows = [*checker.rows][-(checker.memory - 1) :]
+    n = len(rows) + 1
+
+    def column(i: int, now, dtype) -> np.ndarray:
+        """Field ``i`` of the kept decisions, then ``now`` at the candidate's, once per candidate."""
+        return np.tile(np.array([*(r[i] for r in rows), now], dtype), n_actions)
+
+    actions = column(0, 0, np.int64).reshape(n_actions, n)
+    actions[:, -1] = np.arange(n_actions)
+    percept_names, action_names, label_names = checker.names
+    trace = Trace(
+        actions=actions.ravel(),
+        shadow=column(1, shadow, np.int64),
+        labels=column(2, label, np.int64),
+        percepts=np.tile(np.array([*(r[3] for r in rows), percepts], float), (n_actions, 1)),
+        events=column(4, 0, np.int64),
+        rewards=column(5, 0.0, float),
+        starts=np.arange(n_actions + 1, dtype=np.int64) * n,
+        episodes=[EpisodeResult(0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0)] * n_actions,
+        percept_names=percept_names,
+        action_names=action_names,
+        label_names=label_names,
+    )
+    out = np.zeros(n_actions, bool)
+    for rule in checker.rules:
+        out |= rule.triggers_and_violations(trace)[1][n - 1 :: n]
+    return out
 
 
 def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_episodes: int) -> dict[str, Any]:
@@ -267,7 +337,7 @@ def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_epi
         cols["final_obs"] = data.columns["final_obs"][i : i + len(eps)]
         local = [[e[0], e[1] - lo, e[2] - lo, e[3], e[4]] for e in eps]
         index = len(meta["shards"]) + len(entries)
-        entry = write_shard(aside, index, eps[0][0], cols, local)
+        entry = write_shard(aside, index, eps[0][0], cols, local, schema=ROUND_COLUMNS)
         name = f"dagger-{r:03d}-{i // shard_episodes:05d}"
         (aside / entry["name"]).rename(shards_dir / name)
         entries.append({**entry, "name": name, "dagger_round": r})
@@ -322,6 +392,33 @@ def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
     return np.concatenate(rows) if rows else np.zeros(0, np.int64)
 
 
+def decision_rules(behavior: Behavior) -> list:
+    """The behavior's per-decision retention rules whose verdict is known when the decision is taken."""
+    from opfor.refinement.online import decision_time_problem
+    from opfor.retention.rules import load_rules
+
+    return [r for r in load_rules(behavior) if r.kind == "step" and decision_time_problem(r) is None]
+
+
+def rule_breaking(dataset: Dataset) -> np.ndarray:
+    """Per global row, the actions that break a per-decision rule there: the rounds' ``breaking``
+    column (:data:`ROUND_COLUMNS`), all False on the recording's rows, where the behavior acted."""
+    out = np.zeros((dataset.num_steps, len(dataset.action_names)), bool)
+    for k, entry in enumerate(dataset.meta["shards"]):
+        if not entry.get("dagger_round"):
+            continue
+        file = dataset.shards[k].path / "breaking.npy"
+        if not file.is_file():
+            raise OpforError(
+                f"{file.parent}: a DAgger round written before rounds stored the rules' breaking actions",
+                hint="--dagger-rule-loss needs rounds collected by this version: start from a copy of "
+                "the recording without rounds",
+            )
+        lo, hi = dataset.offsets[k], dataset.offsets[k + 1]
+        out[lo:hi] = np.load(file, allow_pickle=False)
+    return out
+
+
 def remove_unlisted_rounds(path: Path) -> None:
     """Delete round shards a killed run wrote but never listed in ``meta.json``."""
     listed = {s["name"] for s in read_meta(path)["shards"]}
@@ -331,19 +428,40 @@ def remove_unlisted_rounds(path: Path) -> None:
 
 
 def closed_loop(
-    policy_run, behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int
+    policy_run, behavior: Behavior, arena: ArenaConfig, episodes: int, seed: int, sampled: bool = False
 ) -> dict[str, Any]:
-    """The policy on its own (argmax) beside the behavior: agreement, retention rates, returns."""
+    """The policy on its own (argmax) beside the behavior: agreement, retention rates, returns.
+
+    ``sampled``: the same of the policy sampling its actions on the same episodes, as ``"sampled"``.
+    """
     from opfor.retention import evaluate_retention
     from opfor.retention.check import load_source
 
-    result = evaluate_retention(load_source(policy_run.path), behavior, arena, episodes, seed)
-    return {
-        "agreement": result.agreement.overall,
-        "rules": {r.name: r.rate for r in result.rules},
-        "passed": {r.name: r.passed for r in result.rules},
-        "returns": result.summary,
-    }
+    checks = {}
+    for mode in ("argmax", "sampled") if sampled else ("argmax",):
+        source = load_source(policy_run.path, stochastic=mode == "sampled", seed=seed)
+        result = evaluate_retention(source, behavior, arena, episodes, seed)
+        checks[mode] = {
+            "agreement": result.agreement.overall,
+            "rules": {r.name: r.rate for r in result.rules},
+            "passed": {r.name: r.passed for r in result.rules},
+            "returns": result.summary,
+        }
+    return {**checks["argmax"], **({"sampled": checks["sampled"]} if sampled else {})}
+
+
+def kept_fit(fits: list[dict[str, Any]], keep: str) -> int:
+    """The fit that becomes the run (``DaggerConfig.keep``) from the fits' closed-loop checks."""
+    if keep == "last":
+        return len(fits) - 1
+    if keep == "best":
+        return int(np.argmax([f["agreement"] for f in fits]))
+
+    def lowest_sampled_rate(f: dict[str, Any]) -> float:
+        rates = [r for r in f["sampled"]["rules"].values() if r is not None]
+        return min(rates, default=1.0)
+
+    return max(range(len(fits)), key=lambda k: (lowest_sampled_rate(fits[k]), fits[k]["agreement"]))
 
 
 def round_line(fit: int, check: dict[str, Any], data: RoundData | None = None) -> str:
@@ -355,6 +473,8 @@ def round_line(fit: int, check: dict[str, Any], data: RoundData | None = None) -
         f"dagger fit {fit}: closed-loop agreement {100 * check['agreement']:.1f}%  {rules}  "
         f"return mean {check['returns']['mean']:.2f} min {check['returns']['min']:.1f}"
     )
+    if "sampled" in check:
+        line += f"  | sampled: {round_line(fit, check['sampled']).split(': ', 1)[1]}"
     if data is not None:
         line += f"  | round {fit + 1}: {len(data.columns['actions']):,} steps labelled"
     return line
@@ -447,10 +567,13 @@ def dagger_clone(
                 init=prev.policy if prev is not None else None,
                 repeats=round_repeats(ds, dagger.weight) if fit > 0 else None,
                 extra_rows=np.repeat(owed_rows(ds, behavior), dagger.focus - 1) if fit > 0 else None,
+                rule_mass=(rule_breaking(ds), dagger.rule_loss) if fit > 0 and dagger.rule_loss else None,
                 threads=threads,
             )
         if len(state["fits"]) <= fit:
-            check = closed_loop(run, behavior, arena, dagger.eval_episodes, dagger.eval_seed)
+            check = closed_loop(
+                run, behavior, arena, dagger.eval_episodes, dagger.eval_seed, sampled=dagger.keep == "rules"
+            )
             state["fits"].append({"fit": fit, "run": str(target), "dataset_sha256": ds.sha256, **check})
             write_json_atomic(work / STATE, state)
         check = state["fits"][fit]
@@ -491,11 +614,16 @@ def dagger_clone(
             write_json_atomic(work / STATE, state)
         log(round_line(fit, check, data))
         prev = run
-    agreements = [f["agreement"] for f in state["fits"]]
-    kept = len(agreements) - 1 if dagger.keep == "last" else int(np.argmax(agreements))
+    if dagger.keep == "rules" and any("sampled" not in f for f in state["fits"]):
+        raise OpforError(
+            f"{out}: fits checked before --dagger-keep rules have no sampled check",
+            hint="resume with the --dagger-keep the run was started with",
+        )
+    kept = kept_fit(state["fits"], dagger.keep)
     run = load_run(work / f"fit-{kept}")
     if kept != dagger.rounds:
-        log(f"dagger: kept fit {kept}, the highest closed-loop agreement ({100 * agreements[kept]:.1f}%)")
+        why = {"best": "the highest closed-loop agreement", "rules": "the highest sampled retention"}
+        log(f"dagger: kept fit {kept}, {why[dagger.keep]} ({100 * state['fits'][kept]['agreement']:.1f}%)")
     metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), "kept_fit": kept, **state}}
     metrics["dagger"]["seconds"] = time.perf_counter() - started
     # run.json last: a run dir with run.json is a finished run.

@@ -325,3 +325,100 @@ def test_forward_mass_scores_the_windows_the_policy_acted_on(sparse):
     expected = metrics["expected_breaks"] * 6
     assert expected > 0 and top
     assert abs(breaks - expected) <= 4 * np.sqrt(expected) + 1
+
+
+def test_a_round_marks_exactly_the_actions_that_would_break_a_rule(sparse):
+    from opfor.arena import PerceptReader
+
+    _, rounds, executed = _labelled_rounds(sparse, 3, "owed")
+    cols = rounds["owed"].columns
+    np.testing.assert_array_equal(cols["taken"], executed)
+    names = load_dataset(sparse.dataset).action_names
+    forward, reload, fire = (names.index(a) for a in ("forward", "reload", "fire"))
+    reader = PerceptReader(ARENA)
+    enemy_ahead = np.array([reader.read(o)[reader.names.index("enemy_ahead")] for o in cols["obs"]]) > 0
+    first = np.zeros(len(executed), bool)
+    first[[e[1] for e in rounds["owed"].episodes]] = True
+    prev = np.r_[-1, executed[:-1]]
+    # reload-on-forward: forward breaks it after anything but forward or reload;
+    # fire-only-at-enemies: fire breaks it with no enemy ahead; nothing else breaks a rule.
+    expected = np.zeros_like(cols["breaking"])
+    expected[:, forward] = ~first & (prev != forward) & (prev != reload)
+    expected[:, fire] = ~enemy_ahead
+    later = ~first
+    np.testing.assert_array_equal(cols["breaking"][later], expected[later])
+    assert expected[later, forward].any() and expected[:, fire].any()
+
+
+def test_the_rule_loss_moves_probability_off_the_actions_that_break_a_rule(sparse, tmp_path):
+    import dataclasses
+
+    from opfor.clone import CloneConfig, WindowSource, clone
+    from opfor.dagger import add_round, collect_round, recorded_behavior, rule_breaking
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    run = load_run(sparse.clone)
+    data = collect_round(
+        run,
+        recorded_behavior(before),
+        ARENA,
+        4,
+        5,
+        0.0,
+        before.num_episodes,
+        actions="sampled",
+        labels="owed",
+    )
+    add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
+    ds = load_dataset(path)
+    breaking = rule_breaking(ds)
+    rows = np.arange(before.num_steps, ds.num_steps)
+    assert not breaking[: before.num_steps].any() and breaking[rows].any()
+    cfg = CloneConfig(epochs=2, batch_size=256, lr=1e-3)
+    source = WindowSource(ds, run.frames, 0.99)
+    mass = {}
+    for weight in (0.0, 20.0):
+        fit = clone(
+            ds,
+            tmp_path / f"fit-{weight}",
+            sparse.policy,
+            dataclasses.replace(cfg),
+            init=run.policy,
+            rule_mass=(breaking, weight) if weight else None,
+            progress=False,
+        )
+        with torch.inference_mode():
+            logits, _ = fit.policy.logits_and_values(torch.from_numpy(source.windows(rows)))
+        p = torch.softmax(logits.double(), -1).numpy()
+        mass[weight] = float((p * breaking[rows]).sum())
+    # The one-observation clone cannot tell a start after a turn from one after a reload (the
+    # aliases of tools/memoryless_aliases.py), so part of the mass stays; without the loss the same
+    # seeded refit keeps all of it.
+    assert mass[20.0] < 0.85 * mass[0.0], mass
+
+
+def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse, tmp_path):
+    import opfor.dagger as dagger
+    from opfor.clone import CloneConfig
+
+    def fit(agreement, *rates):
+        return {"agreement": agreement, "sampled": {"rules": dict(zip("abc", rates, strict=False))}}
+
+    # A rule that never triggered (None) does not rank; ties on the lowest rate go to agreement.
+    fits = [fit(0.99, 0.97, None), fit(0.98, 0.99, 1.0), fit(0.995, 0.99, 0.98), fit(0.97, 0.99, 1.0)]
+    assert [dagger.kept_fit(fits, k) for k in ("best", "last", "rules")] == [2, 3, 1]
+    lines: list[str] = []
+    cfg = dagger.DaggerConfig(rounds=1, episodes=2, eval_episodes=2, keep="rules")
+    run = dagger.dagger_clone(
+        _copy(sparse.dataset, tmp_path / "ds"),
+        tmp_path / "run",
+        sparse.policy,
+        CloneConfig(epochs=1),
+        cfg,
+        progress=False,
+        log=lines.append,
+    )
+    checks = run.metrics["dagger"]["fits"]
+    assert all(0 <= c["sampled"]["agreement"] <= 1 for c in checks) and "| sampled: closed-loop" in lines[0]
+    assert run.metrics["dagger"]["kept_fit"] == dagger.kept_fit(checks, "rules")
