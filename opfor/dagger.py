@@ -21,9 +21,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
    ``rule_loss * -log pi(the actions that break none)``, :func:`rule_breaking`).
 
 The run is the fit with the highest closed-loop agreement (``dagger.keep``; ``last``: the last
-fit): a refit on a grown dataset can be worse than the one before it (measured at the tutorial's
-scale: 96.4% after the second round, 91.1% after the third), and the check runs on validation
-seeds, never the test seeds.
+fit; ``rules``: the highest lowest retention rate in sampled play): a refit on a grown dataset
+can be worse than the one before it (measured at the tutorial's scale: 96.4% after the second
+round, 91.1% after the third), and the check runs on validation seeds, never the test seeds.
 
 After every fit the policy's closed-loop agreement with the behavior (argmax actions, the
 behavior as shadow) and its retention rates are measured on fixed validation seeds and printed.

@@ -142,8 +142,8 @@ def test_an_earlier_fit_with_higher_agreement_is_the_run_and_refinement_can_read
 
     measured = dagger.closed_loop
 
-    def falling(run, *args):
-        check = measured(run, *args)
+    def falling(run, *args, **kwargs):
+        check = measured(run, *args, **kwargs)
         fit = int(Path(run.path).name.split("-")[1])
         return {**check, "agreement": 0.9 - 0.1 * fit}  # each refit scores lower
 
