@@ -102,18 +102,25 @@ def _fake_model(n_steps: int, n_envs: int, advantages: np.ndarray):
         rollout_buffer=buf,
         _last_obs=np.zeros((n_envs, 1, 5), np.float32),
         _last_episode_starts=np.zeros(n_envs, bool),
+        warming_up=False,
     )
 
 
 def test_cost_advantage_and_combined_advantage():
-    """cost_gamma 0: A_cost = cost - V_cost; PPO's advantage (A_r - lambda A_cost) / (1 + lambda)."""
+    """cost_gamma 0: A_cost = cost - V_cost; PPO's advantage (A_r - lambda A_cost) / (1 + lambda)
+    (the reward advantage as it is: standardize_reward is the next test's)."""
     rule = SimpleNamespace(name="r", threshold=0.9)
     n_steps, n_envs = 8, 2
     a_reward = np.linspace(-1, 1, n_steps * n_envs, dtype=np.float32).reshape(n_steps, n_envs)
     model = _fake_model(n_steps, n_envs, a_reward)
     ppo = SimpleNamespace(batch_size=4, n_epochs=1)
     c = RetentionConstraint(
-        [rule], model.policy, ConstraintConfig(ki=1.0, lambda_init=0.5, charge_back=0), n_steps, n_envs, ppo
+        [rule],
+        model.policy,
+        ConstraintConfig(ki=1.0, lambda_init=0.5, charge_back=0),
+        n_steps,
+        n_envs,
+        ppo,
     )
     for t in range(n_steps):
         broken = t in (2, 5)
@@ -132,6 +139,64 @@ def test_cost_advantage_and_combined_advantage():
     a_cost = c.costs[..., 0] - v
     expected = (a_reward - lam * a_cost) / (1 + lam)
     np.testing.assert_allclose(model.rollout_buffer.advantages, expected, rtol=1e-5, atol=1e-6)
+
+
+def _broken_rollout(c, model, n_steps, n_envs, broken_at=(2, 5)):
+    for t in range(n_steps):
+        infos = [
+            {"retention_cost": np.array([float(t in broken_at)]), "retention_trigger": np.array([1.0])}
+            for _ in range(n_envs)
+        ]
+        c.on_step(t, infos, np.zeros(n_envs, bool), model.policy, np.zeros(n_envs, bool))
+
+
+def test_standardized_reward_advantage_is_mixed_in_its_standard_deviations():
+    """standardize_reward: (A_r - mean) / std replaces A_r in the mix, so lambda weighs a break in
+    standard deviations of the reward advantage whatever the reward's scale."""
+    rule = SimpleNamespace(name="r", threshold=0.9)
+    n_steps, n_envs = 8, 2
+    a_reward = 40.0 * np.linspace(-1, 1, n_steps * n_envs, dtype=np.float32).reshape(n_steps, n_envs) + 7
+    mixes = []
+    for scale in (1.0, 100.0):
+        model = _fake_model(n_steps, n_envs, scale * a_reward)
+        ppo = SimpleNamespace(batch_size=4, n_epochs=1)
+        cfg = ConstraintConfig(ki=0.0, lambda_init=2.0, standardize_reward=True)
+        c = RetentionConstraint([rule], model.policy, cfg, n_steps, n_envs, ppo)
+        _broken_rollout(c, model, n_steps, n_envs)
+        obs = model.rollout_buffer.observations.reshape(-1, 1, 5)
+        with torch.no_grad():
+            v = c.heads(model.policy.extract_features(torch.from_numpy(obs))).numpy().reshape(n_steps, n_envs)
+        stats = c.end_rollout(model)
+        z = (scale * a_reward - scale * a_reward.mean()) / (scale * a_reward.std())
+        expected = (z - 2.0 * (c.costs[..., 0] - v)) / 3.0
+        np.testing.assert_allclose(model.rollout_buffer.advantages, expected, rtol=1e-4, atol=1e-5)
+        assert stats["reward_advantage_std"][0] == pytest.approx(scale * a_reward.std(), rel=1e-5)
+        mixes.append(model.rollout_buffer.advantages.copy())
+    np.testing.assert_allclose(mixes[0], mixes[1], rtol=1e-4, atol=1e-5)  # the reward's scale is gone
+
+
+def test_the_multiplier_holds_still_during_the_critic_warm_up():
+    """A rollout whose update trains only the critic leaves lambda where it was (no windup on an error
+    the policy cannot act on); the violation rate is still measured, and the next rollout steps."""
+    rule = SimpleNamespace(name="r", threshold=0.9)
+    n_steps, n_envs = 8, 2
+    model = _fake_model(n_steps, n_envs, np.zeros((n_steps, n_envs), np.float32))
+    ppo = SimpleNamespace(batch_size=4, n_epochs=1)
+    cfg = ConstraintConfig(ki=1.0, hold_in_warmup=True)
+    c = RetentionConstraint([rule], model.policy, cfg, n_steps, n_envs, ppo)
+    model.warming_up = True
+    for _ in range(3):
+        _broken_rollout(c, model, n_steps, n_envs, broken_at=range(n_steps))  # every decision broken
+        stats = c.end_rollout(model)
+        assert stats["lambda"][0] == 0.0 and stats["violation_rate"][0] == 1.0
+    model.warming_up = False
+    _broken_rollout(c, model, n_steps, n_envs, broken_at=range(n_steps))
+    assert c.end_rollout(model)["lambda"][0] == pytest.approx(0.9)  # one step: ki * (1.0 - 0.1)
+    # Without the setting the warm-up's rollouts step it as any other.
+    c = RetentionConstraint([rule], model.policy, ConstraintConfig(ki=1.0), n_steps, n_envs, ppo)
+    model.warming_up = True
+    _broken_rollout(c, model, n_steps, n_envs, broken_at=range(n_steps))
+    assert c.end_rollout(model)["lambda"][0] == pytest.approx(0.9)
 
 
 def test_a_broken_rule_is_charged_to_the_decisions_before_it_in_its_episode():

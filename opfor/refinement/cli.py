@@ -72,6 +72,8 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--lagrange-ki", "constraint.ki"),
     ("--lagrange-kp", "constraint.kp"),
     ("--lagrange-kd", "constraint.kd"),
+    ("--hold-lambda-in-warmup", "constraint.hold_in_warmup"),
+    ("--standardize-reward", "constraint.standardize_reward"),
     ("--from-scratch", "from_scratch"),
     ("--policy", "policy.kind"),
     ("--frames", "policy.frames"),

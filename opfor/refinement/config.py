@@ -187,6 +187,17 @@ class ConstraintConfig:
         max=16,
     )
     learning_rate: float = field(1e-3, "Adam learning rate of the cost value heads", min=0.0)
+    hold_in_warmup: bool = field(
+        False,
+        "no multiplier steps during the critic warm-up, whose updates leave the policy as cloned "
+        "(the violation rate is still measured and the cost heads fitted)",
+    )
+    standardize_reward: bool = field(
+        False,
+        "standardise the reward advantages over the rollout before the costs' are subtracted "
+        "(OmniSafe's standardized_rew_adv): a multiplier then weighs a broken rule in standard "
+        "deviations of the reward advantage, whatever the arena's reward scale",
+    )
 
 
 @dataclass(frozen=True)

@@ -15,10 +15,18 @@ at or below ``1 - threshold``. Once per rollout:
 2. each rule's multiplier takes one step of the PID-Lagrangian update of Stooke, Achiam & Abbeel
    (ICML 2020, "Responsive Safety in RL by PID Lagrangian Methods") on the rollout's violation rate
    (:class:`PIDLagrangian`; a plain SGD-like step, never Adam, whose step on a scalar is about its
-   learning rate whatever the error);
+   learning rate whatever the error). With ``constraint.hold_in_warmup``, not during the critic
+   warm-up: its updates leave the policy as cloned, so the error it measures is one nothing can
+   act on yet (the demo's clone has its multiplier at the cap of 5 by 10k decisions, before PPO's
+   first update). Measured, neither this nor ``standardize_reward`` (3) changed how often the
+   training rollouts break a rule (docs/results.md), so both are off by default;
 3. PPO's advantages become ``(A_reward - sum_i lambda_i A_cost_i) / (1 + sum_i lambda_i)``
-   (OmniSafe's ``PPOLag`` / ``CPPOPID`` surrogate), and SB3's update runs on them unchanged;
-4. the cost heads are fitted to the rollout's cost returns;
+   (OmniSafe's ``PPOLag`` / ``CPPOPID`` surrogate), and SB3's update runs on them unchanged. With
+   ``constraint.standardize_reward`` the reward advantages are standardised over the rollout
+   first, as OmniSafe's buffer does (``standardized_rew_adv``): a multiplier then weighs a broken
+   rule in standard deviations of the reward advantage, whatever the arena's reward scale;
+4. the cost heads are fitted to the rollout's cost returns (during the warm-up too, so that PPO's
+   first cost advantages come from a fitted head, like its reward advantages);
 5. with ``constraint.correction`` > 0, after PPO's update a **correction step** moves the policy's
    probability, at each decision of the rollout that broke a rule, to the actions that would have
    kept every rule there (``info["retention_allowed"]``): the loss is -log pi(allowed | s), weighted
@@ -49,7 +57,9 @@ class PIDLagrangian:
 
     The error is e = measured violation rate - allowed rate. The integral I <- max(0, I + ki * e)
     accumulates it, P is its moving average, and D is the positive part of that average's rise
-    over ``d_delay`` updates; both I and lambda are clipped to ``lambda_max`` (anti-windup). With
+    over ``d_delay`` updates; both I and lambda are clipped to ``lambda_max`` (anti-windup: a
+    multiplier at its cap falls at the first rollout that keeps the rule, where OmniSafe's
+    unclipped integral would first have to work off what it gathered above the cap). With
     ``kp = kd = 0`` this is the plain Lagrangian step lambda <- max(0, lambda + ki * e).
     """
 
@@ -203,10 +213,18 @@ class RetentionConstraint:
         triggers = self.triggers.sum(axis=(0, 1))
         violations = (self.costs * self.triggers).sum(axis=(0, 1))
         rate = np.where(triggers > 0, violations / np.maximum(triggers, 1), 0.0)
-        lambdas = np.array(
-            [pid.update(float(e)) for pid, e in zip(self.pids, rate - self.allowed, strict=True)]
-        )
-        mixed = (buf.advantages - (adv * lambdas).sum(-1)) / (1.0 + lambdas.sum())
+        if self.config.hold_in_warmup and model.warming_up:
+            # The policy does not learn from this rollout: an error it cannot act on is not integrated.
+            lambdas = self.lambdas
+        else:
+            lambdas = np.array(
+                [pid.update(float(e)) for pid, e in zip(self.pids, rate - self.allowed, strict=True)]
+            )
+        reward_adv = buf.advantages
+        reward_std = float(reward_adv.std())
+        if self.config.standardize_reward:
+            reward_adv = (reward_adv - reward_adv.mean()) / (reward_std + 1e-8)
+        mixed = (reward_adv - (adv * lambdas).sum(-1)) / (1.0 + lambdas.sum())
         buf.advantages[:] = mixed.astype(buf.advantages.dtype)
 
         head_loss = self._fit(features, torch.from_numpy(returns.reshape(n_steps * n_envs, -1)))
@@ -218,6 +236,7 @@ class RetentionConstraint:
             "cost": violations / (n_steps * n_envs),
             "triggers": triggers,
             "head_loss": np.full_like(triggers, head_loss),
+            "reward_advantage_std": np.full_like(triggers, reward_std),
         }
         return self.last
 
@@ -286,10 +305,11 @@ class RetentionConstraint:
         """The last rollout's figures to SB3's logger (TensorBoard ``constraint/*``)."""
         for i, name in enumerate(self.names):
             for key, values in self.last.items():
-                if key != "head_loss":
+                if key not in ("head_loss", "reward_advantage_std"):
                     logger.record(f"constraint/{key}/{name}", float(values[i]))
         if self.last:
             logger.record("constraint/head_loss", float(self.last["head_loss"][0]))
+            logger.record("constraint/reward_advantage_std", float(self.last["reward_advantage_std"][0]))
 
     def state_dict(self) -> dict[str, Any]:
         """What a checkpoint keeps: multipliers, heads, their optimizer, the unreported counts."""
