@@ -259,6 +259,110 @@ def test_the_correction_step_moves_probability_to_the_actions_that_keep_the_rule
     assert free.correct(model.policy, 1e-3, 0.5) == {}
 
 
+# -- the expected cost ------------------------------------------------------------------------------
+
+
+def test_clipped_expected_cost_is_the_weighted_probability_clipped_as_ppo_clips():
+    """Its value is sum_a w * pi(a); no gradient where pi fell below (1 - clip) * pi_old, the full
+    slope where it is inside the clip or above it."""
+    from opfor.refinement.constraint import clipped_expected_cost
+
+    old = torch.tensor([[0.5, 0.3, 0.2], [0.5, 0.3, 0.2]])
+    weights = torch.tensor([[0.0, 2.0, 1.0], [0.0, 2.0, 1.0]])
+    probs = torch.tensor([[0.5, 0.3, 0.2], [0.62, 0.2, 0.18]], requires_grad=True)
+    loss = clipped_expected_cost(probs, old, weights, clip=0.1)
+    # Row 2: action 1 fell to 0.2 < 0.27 (clipped at 0.27); action 2 at 0.18 is inside the clip.
+    assert loss.item() == pytest.approx(((2 * 0.3 + 0.2) + (2 * 0.27 + 0.18)) / 2)
+    loss.backward()
+    np.testing.assert_allclose(probs.grad.numpy(), [[0.0, 1.0, 0.5], [0.0, 0.0, 0.5]])
+
+
+def test_the_actions_priced_at_a_decision_are_those_that_break_the_rule_there():
+    """info["retention_breaking"] of the action taken is the cost charged for it; stepping forward
+    after a turn breaks reload-on-forward, after a reload it does not."""
+    from opfor.arena import ACTIONS, VOCABULARY, KillBoxEnv
+    from opfor.behavior import load_behavior
+    from opfor.policies.history import HistoryWrapper
+    from opfor.refinement.costs import RuleCosts
+    from opfor.retention import load_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    kept = [r for r in load_rules(behavior) if r.name == "reload-on-forward"]
+    env = RuleCosts(HistoryWrapper(KillBoxEnv(config=ARENA), 4), kept, behavior, 0.0, ARENA, True)
+    env.reset(seed=3)
+    forward = ACTIONS.index("forward")
+    script = ["turn_left", "forward", "reload", "forward", "turn_left", "forward", "forward"]
+    rng = np.random.default_rng(0)
+    script += [ACTIONS[i] for i in rng.integers(len(ACTIONS), size=200)]
+    breaks_forward = []
+    for name in script:
+        a = ACTIONS.index(name)
+        *_, info = env.step(a)
+        assert info["retention_breaking"].shape == (len(ACTIONS), 1)
+        assert info["retention_breaking"][a, 0] == bool(info["retention_cost"][0])
+        # Only a step forward can break this rule.
+        assert not np.delete(info["retention_breaking"][:, 0], forward).any()
+        breaks_forward.append(bool(info["retention_breaking"][forward, 0]))
+    assert breaks_forward[:7] == [False, True, False, False, False, True, False]
+    assert 0 < sum(breaks_forward) < len(script)
+
+
+def test_the_expected_cost_joins_ppos_loss_and_lowers_the_probability_of_breaking(habit, tmp_path):
+    """With every advantage zeroed and no value loss, only the expected cost moves the policy: one
+    update takes probability from the actions that would break the rule at the rollout's decisions."""
+    from opfor.refinement.loop import Refinement, _Callback
+    from opfor.refinement.plan import make_plan
+
+    cfg = quick(
+        steps=1024,
+        critic_warmup__steps=0,
+        retain__rules=["reload-before-turn>=0.9"],
+        constraint__lambda_init=5.0,
+        constraint__ki=0.0,
+        constraint__expected_cost=3.0,
+        ppo__learning_rate=1e-3,
+        ppo__target_kl=0.0,
+        ppo__vf_coef=0.0,
+        ppo__anneal_lr=False,  # annealed, the run's only update would have a learning rate of 0
+    )
+    refinement = Refinement(make_plan(load_run(habit.clone), tmp_path / "e", cfg), None, False, False, None)
+    refinement.next_eval = refinement.next_checkpoint = 10**9  # no evaluation point, no checkpoint
+    model = refinement.model
+    c = model.constraint
+    end_rollout = c.end_rollout
+    seen = {}
+
+    def expected(obs: torch.Tensor, breaking: torch.Tensor) -> float:
+        with torch.no_grad():
+            return float((model.policy.get_distribution(obs).distribution.probs * breaking).sum())
+
+    def then_zero(m):
+        stats = end_rollout(m)
+        buf = m.rollout_buffer
+        buf.advantages[:] = 0.0  # neither the reward nor the sampled cost moves the policy now
+        seen["obs"] = torch.as_tensor(buf.observations.reshape(-1, *buf.obs_shape))
+        seen["breaking"] = torch.from_numpy(
+            c.breaking[..., 0].reshape(len(seen["obs"]), -1).astype(np.float32)
+        )
+        seen["before"] = expected(seen["obs"], seen["breaking"])
+        return stats
+
+    c.end_rollout = then_zero
+    model.learn(total_timesteps=1024, callback=_Callback(refinement))
+    assert seen["breaking"].sum() > 0 and seen["before"] > 0
+    assert c.expected_losses and c.expected_losses[0] > 0
+    assert expected(seen["obs"], seen["breaking"]) < 0.97 * seen["before"]
+    assert "evaluate_actions" not in vars(model.policy) and "_get_samples" not in vars(model.rollout_buffer)
+
+
+def test_the_expected_cost_needs_a_constrained_rule_it_can_price(tmp_path):
+    from opfor.errors import OpforError
+    from opfor.refinement.config import check_config
+
+    with pytest.raises(OpforError, match="no rule is constrained"):
+        check_config(with_overrides(RefineConfig(), {"constraint.expected_cost": 1.0}))
+
+
 # -- a constrained refinement ---------------------------------------------------------------------------
 
 ARENA = TINY_ENEMIES

@@ -112,6 +112,11 @@ class EvalConfig:
         0, "seed of the final test (0: the seeds of 'opfor run --seed 0')", min=0, max=2**32 - 1
     )
     deterministic: bool = field(True, "act with the most probable action; false: sample (seeded)")
+    both_modes: bool = field(
+        False,
+        "evaluation points also play their episodes in the other mode (argmax and sampled), and the "
+        "gate requires every --retain rule in both; the return chosen on stays the selection mode's",
+    )
 
 
 @dataclass(frozen=True)
@@ -177,6 +182,13 @@ class ConstraintConfig:
         "learning rate of the correction step, a multiple of PPO's (0: none): after each update, the "
         "decisions that broke a rule move probability to the actions that would have kept it, "
         "weighted by the rules' multipliers",
+        min=0.0,
+    )
+    expected_cost: float = field(
+        0.0,
+        "weight of the expected cost in PPO's loss (0: none): at every decision of the rollout, the "
+        "probability the policy gives the actions that would break a rule there, weighted by the rules' "
+        "multipliers as a sampled break is in PPO's normalised advantage, under PPO's clip",
         min=0.0,
     )
     charge_back: int = field(
@@ -262,6 +274,12 @@ def check_config(cfg: RefineConfig, where: Location | None = None) -> RefineConf
     if cfg.retain.boost > 0 and not cfg.retain.rules:
         diags.error(
             where, "'retain.boost' raises BC strength when a --retain rule fails, but no rule is given"
+        )
+    if cfg.constraint.expected_cost > 0 and not (cfg.retain.rules and cfg.retain.constrain):
+        diags.error(
+            where,
+            "'constraint.expected_cost' prices the actions that break constrained --retain rules, "
+            "but no rule is constrained (give --retain, without --gate-only)",
         )
     for name in cfg.bc.actions:
         if name not in ACTIONS:

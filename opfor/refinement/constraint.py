@@ -33,7 +33,19 @@ at or below ``1 - threshold``. Once per rollout:
    by lambda_i / (1 + sum lambda) of the rules broken. PPO's gradient of a cost vanishes where the
    policy is sure of the action that breaks the rule (a softmax's log-probability has no slope at
    1), which is where a clone's slips are: after an off-script turn it steps forward with
-   certainty. The correction's cross-entropy has its full slope there.
+   certainty. The correction's cross-entropy has its full slope there;
+6. with ``constraint.expected_cost`` K > 0, PPO's own loss gains the rollout's **expected cost**:
+   at every decision, ``sum_a w(s, a) * pi(a | s)`` over the actions that would break a rule there
+   (``info["retention_breaking"]``), ``w`` = K * sum_i lambda_i [a breaks rule i] / (1 + sum lambda)
+   divided by the standard deviation of the mixed advantages, which is the weight a sampled break
+   has in PPO's normalised advantage (with cost discount 0, the sampled cost's policy gradient is
+   this term's gradient in expectation: K = 1 doubles the cost's pull and removes most of its noise).
+   A sampled break of the rule is rare (one or two a rollout of 2,048 decisions); the probability
+   the policy gives breaking actions is spread thin over hundreds of decisions, and only this
+   term sees all of it. It is clipped as PPO's surrogate is (:func:`clipped_expected_cost`: no
+   gradient once a probability fell below ``1 - clip`` of the rollout's) and joins the very loss
+   SB3 backpropagates (:meth:`RetentionConstraint.expected_cost_in_loss`), so PPO's gradient clip,
+   Adam and KL stop bound it with the rest of the update.
 
 The cost heads read the policy's base features *detached*: they learn beside the policy without
 moving the features its actions are read from, and they are not part of the saved policy.
@@ -42,6 +54,8 @@ moving the features its actions are read from, and they are not part of the save
 from __future__ import annotations
 
 from collections import deque
+from collections.abc import Iterator
+from contextlib import contextmanager
 from typing import Any
 
 import numpy as np
@@ -90,6 +104,36 @@ class PIDLagrangian:
         self.integral, self.p, self.value = float(state["integral"]), float(state["p"]), float(state["value"])
         self.history.clear()
         self.history.extend(float(x) for x in state["history"])
+
+
+def clipped_expected_cost(
+    probs: torch.Tensor, old_probs: torch.Tensor, weights: torch.Tensor, clip: float
+) -> torch.Tensor:
+    """Mean over decisions of ``sum_a weights * pi(a)``, clipped pessimistically as PPO's surrogate is.
+
+    Per action ``old * max(r, clip(r, 1 - clip, 1 + clip))`` with ``r = pi / old``, written without
+    the division: a probability pushed below ``(1 - clip) * old`` gets no more gradient in this
+    update; one above ``(1 + clip) * old`` is pulled back with its full slope.
+    """
+    kept = torch.maximum(probs, torch.clamp(probs, (1.0 - clip) * old_probs, (1.0 + clip) * old_probs))
+    return (weights * kept).sum(-1).mean()
+
+
+class _AddToLoss(torch.autograd.Function):
+    """The identity on ``x``; backpropagating any loss computed from it also adds ``extra``'s gradient.
+
+    SB3's update differentiates one loss built from what ``evaluate_actions`` returns: routing a term
+    through the values it returns puts that term into the very same backward pass (its gradient 1,
+    whatever the value loss's weight), under the same gradient clip and Adam step.
+    """
+
+    @staticmethod
+    def forward(ctx, x: torch.Tensor, extra: torch.Tensor) -> torch.Tensor:
+        return x.view_as(x)
+
+    @staticmethod
+    def backward(ctx, grad: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return grad, torch.ones((), dtype=grad.dtype)
 
 
 class CostHeads(nn.Module):
@@ -142,6 +186,15 @@ class RetentionConstraint:
         self.corrections: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.correction_optimizer = torch.optim.Adam(policy.parameters(), lr=1e-4, eps=1e-5)
         self.charge_back = config.charge_back
+        self.expected_cost = config.expected_cost
+        self.normalize_advantage = getattr(ppo, "normalize_advantage", True)
+        if self.expected_cost > 0:
+            # Which actions would break which rule, at every decision (info["retention_breaking"]).
+            self.breaking = np.zeros((n_steps, n_envs, n_actions, len(rules)), bool)
+        # Per decision, in SB3's flattened order: the expected cost's weight per action, pi_old.
+        self.action_weights: torch.Tensor | None = None
+        self.old_probs: torch.Tensor | None = None
+        self.expected_losses: list[float] = []
         self.triggers = np.zeros(shape, np.float32)
         self.bootstrap = np.zeros(shape, np.float32)  # gamma * V_cost(terminal obs) at truncations
         self.last: dict[str, np.ndarray] = {}  # the last rollout's statistics per rule
@@ -174,6 +227,8 @@ class RetentionConstraint:
             self.charges[pos, i] = cost
             self.triggers[pos, i] = info["retention_trigger"]
             self.allowed_actions[pos, i] = info.get("retention_allowed", True)
+            if self.expected_cost > 0:
+                self.breaking[pos, i] = info["retention_breaking"]
             self.bootstrap[pos, i] = 0.0
             # The earlier decisions of the same episode in this rollout share the charge.
             back = pos
@@ -229,6 +284,7 @@ class RetentionConstraint:
 
         head_loss = self._fit(features, torch.from_numpy(returns.reshape(n_steps * n_envs, -1)))
         self._keep_corrections(buf, lambdas)
+        expected = self._price_actions(model.policy, obs, lambdas, float(mixed.std()))
         self._since += np.stack([triggers, violations, np.full_like(triggers, n_steps * n_envs)])
         self.last = {
             "lambda": lambdas,
@@ -238,7 +294,74 @@ class RetentionConstraint:
             "head_loss": np.full_like(triggers, head_loss),
             "reward_advantage_std": np.full_like(triggers, reward_std),
         }
+        if expected is not None:
+            self.last["expected_violations"] = expected
         return self.last
+
+    def _price_actions(
+        self, policy, obs: np.ndarray, lambdas: np.ndarray, mixed_std: float
+    ) -> np.ndarray | None:
+        """The expected cost's weights and pi_old for the next update; per rule, the rollout's
+        expected number of breaks (the probability its decisions gave breaking actions, summed)."""
+        self.action_weights = self.old_probs = None
+        if self.expected_cost <= 0:
+            return None
+        n_steps, n_envs, n_actions, _ = self.breaking.shape
+        with torch.no_grad():
+            probs = torch.cat(
+                [
+                    policy.get_distribution(
+                        torch.as_tensor(obs[i : i + 1024], dtype=torch.float32)
+                    ).distribution.probs
+                    for i in range(0, len(obs), 1024)
+                ]
+            ).reshape(n_steps, n_envs, n_actions)
+        breaking = torch.from_numpy(self.breaking.astype(np.float32))
+        scale = self.expected_cost / (1.0 + lambdas.sum())
+        if self.normalize_advantage:
+            scale /= mixed_std + 1e-8
+        weights = scale * (breaking * torch.from_numpy(lambdas.astype(np.float32))).sum(-1)
+
+        def flat(x: torch.Tensor) -> torch.Tensor:  # SB3's swap_and_flatten: row env * n_steps + t
+            return x.transpose(0, 1).reshape(n_steps * n_envs, n_actions)
+
+        self.action_weights, self.old_probs = flat(weights), flat(probs)
+        return (probs[..., None] * breaking).sum(dim=(0, 1, 2)).numpy()
+
+    @contextmanager
+    def expected_cost_in_loss(self, model) -> Iterator[None]:
+        """While SB3's ``train()`` runs inside, its loss gains the expected cost (module doc, 6).
+
+        The rollout buffer's ``_get_samples`` is watched for the minibatch's rows, and the policy's
+        ``evaluate_actions`` returns values that carry the term into SB3's backward pass.
+        """
+        if self.action_weights is None:
+            yield
+            return
+        policy, buf = model.policy, model.rollout_buffer
+        clip = float(model.clip_range(model._current_progress_remaining))
+        weights, old = self.action_weights, self.old_probs
+        rows: list[np.ndarray] = []
+        get_samples, evaluate_actions = buf._get_samples, policy.evaluate_actions
+
+        def samples(batch_inds: np.ndarray, env=None):
+            rows[:] = [batch_inds]
+            return get_samples(batch_inds, env)
+
+        def evaluate(obs: torch.Tensor, actions: torch.Tensor):
+            values, log_prob, entropy = evaluate_actions(obs, actions)
+            at = torch.as_tensor(rows[0])
+            probs = policy.get_distribution(obs).distribution.probs
+            extra = clipped_expected_cost(probs, old[at], weights[at], clip)
+            self.expected_losses.append(extra.item())
+            return _AddToLoss.apply(values, extra), log_prob, entropy
+
+        buf._get_samples, policy.evaluate_actions = samples, evaluate
+        self.expected_losses = []
+        try:
+            yield
+        finally:
+            del buf._get_samples, policy.evaluate_actions
 
     def _keep_corrections(self, buf, lambdas: np.ndarray) -> None:
         """The rollout's decisions that broke a rule, for :meth:`correct` after PPO's update."""
@@ -307,6 +430,8 @@ class RetentionConstraint:
             for key, values in self.last.items():
                 if key not in ("head_loss", "reward_advantage_std"):
                     logger.record(f"constraint/{key}/{name}", float(values[i]))
+        if self.expected_losses:
+            logger.record("constraint/expected_cost_loss", float(np.mean(self.expected_losses)))
         if self.last:
             logger.record("constraint/head_loss", float(self.last["head_loss"][0]))
             logger.record("constraint/reward_advantage_std", float(self.last["reward_advantage_std"][0]))

@@ -6,7 +6,9 @@ itself: after each step it reports, per per-decision ``--retain`` rule, whether 
 triggered the rule and whether it broke it (``info["retention_trigger"]``,
 ``info["retention_cost"]``: 1 at a decision that breaks it, 0 elsewhere; at such a decision
 ``info["retention_allowed"]``, the actions the correction step moves it to: the behavior's when it
-breaks none in its place, else all that do). The constraint
+breaks none in its place, else all that do; with ``price_actions``, at every decision
+``info["retention_breaking"]``, ``(actions, rules)``: which actions would have broken which rule
+there, what the constraint's expected cost is made of). The constraint
 (:mod:`opfor.refinement.constraint`) learns from those costs; with ``retain.penalty`` X, every
 broken rule also costs X in the rewards PPO learns from (``info["retention_penalty"]``) -- a
 reload the arena charges 2 for is kept when skipping it would cost more. The returns that are
@@ -62,10 +64,19 @@ class RuleCosts(gym.Wrapper):
     observation). ``info["retention_penalty"]`` is what was subtracted at the step.
     """
 
-    def __init__(self, env: gym.Env, rules: list, behavior: Behavior, penalty: float, arena: ArenaConfig):
+    def __init__(
+        self,
+        env: gym.Env,
+        rules: list,
+        behavior: Behavior,
+        penalty: float,
+        arena: ArenaConfig,
+        price_actions: bool = False,
+    ):
         super().__init__(env)
         self.rules = rules
         self.penalty = penalty
+        self.price_actions = price_actions
         self.shadow = shadow_of(behavior)
         self.reader = PerceptReader(arena)
         self.checker = DecisionChecker(rules, behavior)
@@ -83,6 +94,9 @@ class RuleCosts(gym.Wrapper):
         """Step the arena; report the rules' verdicts on the decision, charge the penalty."""
         shadow_action = self.shadow.act(self.percepts)
         label = self.shadow.label_index
+        n_actions = int(self.action_space.n)
+        if self.price_actions:
+            breaking = self.checker.breaking(n_actions, shadow_action, label, self.percepts)
         obs, reward, terminated, truncated, info = self.env.step(action)
         events = int(self.env.unwrapped.last_events)
         self.checker.record(int(action), shadow_action, label, self.percepts, events, float(reward))
@@ -91,10 +105,12 @@ class RuleCosts(gym.Wrapper):
         info["retention_trigger"] = triggered.astype(np.float32)
         info["retention_cost"] = broken.astype(np.float32)
         info["retention_penalty"] = cost
+        if self.price_actions:
+            info["retention_breaking"] = breaking
         if broken.any():
             # Where the constraint's correction step moves the policy's probability to.
             info["retention_allowed"] = correction_target(
-                self.checker.allowed_instead(int(self.action_space.n)), shadow_action
+                self.checker.allowed_instead(n_actions), shadow_action
             )
         self.percepts = self.reader.read(obs[-1])
         return obs, float(reward) - cost, terminated, truncated, info

@@ -5,7 +5,9 @@ At each evaluation point the policy is rolled out (most probable actions by defa
 ``--retain`` rules the same rollout also runs the authored behavior as a shadow and checks the
 rules (:func:`opfor.retention.evaluate_retention`), so return and retention are measured on the
 very same episodes. :func:`choose` is the gate: the best-returning (or latest) point among those
-meeting every requirement.
+meeting every requirement. With ``eval.both_modes`` a point also plays the same episodes in the
+other mode, and a requirement is met only when it holds in both (PPO optimises the sampled policy,
+and its habit can erode in sampled play while the most probable actions keep it).
 """
 
 from __future__ import annotations
@@ -70,12 +72,15 @@ class EvalPoint:
 
     @property
     def failures(self) -> list[str]:
-        """``rule rate < threshold`` for each requirement not met."""
-        return [
-            f"{name} {_pct(r['rate'])} < {_pct(r['threshold'])}"
-            for name, r in self.rules.items()
-            if not r["passed"]
-        ]
+        """``rule rate < threshold`` for each requirement not met (``rule (sampled) ...``: other mode)."""
+        out = []
+        for name, r in self.rules.items():
+            other = r.get("other")
+            if not r.get("passed_in_mode", r["passed"]):
+                out.append(f"{name} {percent(r['rate'])} < {percent(r['threshold'])}")
+            if other is not None and not other["passed"]:
+                out.append(f"{name} ({other['mode']}) {percent(other['rate'])} < {percent(r['threshold'])}")
+        return out
 
     def to_json(self) -> dict[str, Any]:
         """A JSON-ready dict (the inverse of :meth:`from_json`)."""
@@ -104,7 +109,8 @@ class EvalPoint:
         )
 
 
-def _pct(x: float | None) -> str:
+def percent(x: float | None) -> str:
+    """A rate as ``97.8%`` (``n/a`` when it was never measured)."""
     return "n/a" if x is None else f"{100 * x:.1f}%"
 
 
@@ -128,18 +134,35 @@ class Evaluator:
         rules: list | None = None,
         deterministic: bool = True,
         shield: list | None = None,
+        both_modes: bool = False,
     ):
         self.arena, self.episodes, self.seed = arena, episodes, seed
         self.behavior, self.rules = behavior, rules or []
         self.deterministic = deterministic
         self.shield = shield or []
+        self.both_modes = both_modes
 
     def __call__(self, policy: OpforPolicy, path: Path) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
-        """The Table-2 summary of the episodes' returns and each rule's verdict."""
+        """The Table-2 summary of the episodes' returns and each rule's verdict (both modes: module doc)."""
+        summary, verdicts = self.play(policy, path, self.deterministic)
+        if not (self.both_modes and self.rules):
+            return summary, verdicts
+        other_summary, other = self.play(policy, path, not self.deterministic)
+        mode = "sampled" if self.deterministic else "argmax"
+        for name, v in verdicts.items():
+            o = other[name]
+            v["other"] = {"mode": mode, "rate": o["rate"], "triggers": o["triggers"], "passed": o["passed"]}
+            v["passed_in_mode"], v["passed"] = v["passed"], v["passed"] and o["passed"]
+        return {**summary, "mean_other_mode": other_summary["mean"]}, verdicts
+
+    def play(
+        self, policy: OpforPolicy, path: Path, deterministic: bool
+    ) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
+        """The summary and verdicts of the episodes played in one mode."""
         was_training = policy.training
         policy.set_training_mode(False)
         # Sampled actions draw from a generator seeded by the evaluation seed: same seeds, same episodes.
-        agent = policy_agent(policy, self.arena, path, self.deterministic, self.seed)
+        agent = policy_agent(policy, self.arena, path, deterministic, self.seed)
         if self.shield:
             from opfor.refinement.shield import ShieldedAgent
 
@@ -270,11 +293,20 @@ def choose(points: list[EvalPoint], select: str = "best") -> Selection:
     return Selection(chosen, bool(passing) or not gated, reason, rejected)
 
 
+def _other_mode_cells(point: EvalPoint, rule_names: list[str]) -> list[str]:
+    """A point's mean return and rules' rates in the other mode (``eval.both_modes``)."""
+    rates = [point.rules.get(n, {}).get("other", {}).get("rate") for n in rule_names]
+    return [_cell(point.summary.get("mean_other_mode")), *(_cell(r) for r in rates)]
+
+
 def write_evaluations_csv(path: Path, points: list[EvalPoint]) -> None:
     """Write every evaluation point as one row of ``evaluations.csv`` (tmp + rename)."""
     rule_names = list(dict.fromkeys(name for p in points for name in p.rules))
     constrained = list(dict.fromkeys(name for p in points for name in p.constraint))
+    both = any("mean_other_mode" in p.summary for p in points)
     header = ["steps", "episodes", *CSV_COLUMNS.values(), *(f"rate:{n}" for n in rule_names)]
+    if both:
+        header += ["mean_return_other_mode", *(f"rate_other_mode:{n}" for n in rule_names)]
     header += [f"{key}:{n}" for n in constrained for key in CONSTRAINT_COLUMNS]
     shielded = any("shield_override_rate" in p.summary for p in points)
     header += ["shield_override_rate"] if shielded else []
@@ -290,6 +322,7 @@ def write_evaluations_csv(path: Path, points: list[EvalPoint]) -> None:
                 int(p.summary["episodes"]),
                 *(f"{p.summary[c]:.4f}" for c in CSV_COLUMNS),
                 *("" if r is None else f"{r:.4f}" for r in rates),
+                *(_other_mode_cells(p, rule_names) if both else []),
                 *(
                     _cell(p.constraint.get(n, {}).get(key))
                     for n in constrained

@@ -124,7 +124,14 @@ class Refinement:
             self.checkpoints.remove_stale(keep=set())
         e = cfg.eval
         self.evaluator = Evaluator(
-            plan.arena, e.episodes, e.seed, plan.behavior, plan.rules, e.deterministic, plan.shield
+            plan.arena,
+            e.episodes,
+            e.seed,
+            plan.behavior,
+            plan.rules,
+            e.deterministic,
+            plan.shield,
+            e.both_modes,
         )
         self.next_eval = 0 if not self.points else (self.points[-1].steps // e.every + 1) * e.every
         self.next_checkpoint = (start // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval

@@ -106,7 +106,9 @@ def _costs_wrapper(plan: Plan) -> Callable | None:
                 hint="name a per-decision rule (one with when/expect) in --retain",
             )
     behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
-    return lambda env: RuleCosts(env, rules, behavior, penalty, arena)
+    # The expected cost needs, at every decision, which actions would break which rule.
+    price = cfg.constraint.expected_cost > 0 and bool(plan.constrained)
+    return lambda env: RuleCosts(env, rules, behavior, penalty, arena, price)
 
 
 def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:

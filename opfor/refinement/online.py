@@ -138,6 +138,42 @@ class DecisionChecker:
         ]
         return self._verdicts(rows[-self.memory :])[1]
 
+    def breaking(self, n_actions: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
+        """``(n_actions, rules)``: whether taking each action now would break each rule (outcome unknown).
+
+        :meth:`would_break` of every action at once: one trace whose episodes are the kept
+        decisions, each followed by one candidate, so each rule is evaluated once, not per action.
+        """
+        out = np.zeros((n_actions, len(self.rules)), bool)
+        if not self.rules:
+            return out
+        rows = [*self.rows][-(self.memory - 1) :]
+        n = len(rows) + 1
+
+        def column(i: int, now, dtype) -> np.ndarray:
+            """Field ``i`` of the kept decisions, then ``now`` at the candidate's, once per candidate."""
+            return np.tile(np.array([*(r[i] for r in rows), now], dtype), n_actions)
+
+        actions = column(0, 0, np.int64).reshape(n_actions, n)
+        actions[:, -1] = np.arange(n_actions)
+        percept_names, action_names, label_names = self.names
+        trace = Trace(
+            actions=actions.ravel(),
+            shadow=column(1, shadow, np.int64),
+            labels=column(2, label, np.int64),
+            percepts=np.tile(np.array([*(r[3] for r in rows), percepts], float), (n_actions, 1)),
+            events=column(4, 0, np.int64),
+            rewards=column(5, 0.0, float),
+            starts=np.arange(n_actions + 1, dtype=np.int64) * n,
+            episodes=_NO_EPISODE * n_actions,
+            percept_names=percept_names,
+            action_names=action_names,
+            label_names=label_names,
+        )
+        for i, rule in enumerate(self.rules):
+            out[:, i] = rule.triggers_and_violations(trace)[1][n - 1 :: n]
+        return out
+
     def allowed_instead(self, n_actions: int) -> np.ndarray:
         """Which actions, taken in place of the latest decision's, would have broken no rule."""
         *before, (_, shadow, label, percepts, _, _) = self.rows

@@ -73,6 +73,13 @@ def make_plan(source: Run | None, out: Path, cfg: RefineConfig) -> Plan:
                 gated_only[rule.name] = problem
             else:
                 constrained.append(rule)
+    if cfg.constraint.expected_cost > 0:
+        for rule in constrained:
+            if problem := decision_time_problem(rule, before_acting=True):
+                raise OpforError(
+                    f"{rule.location}: {problem}, so the expected cost cannot price the actions not taken",
+                    hint="leave --expected-cost at 0, or name rules that read only the past in --retain",
+                )
     shield = []
     if cfg.shield:
         from opfor.refinement.shield import shield_rules

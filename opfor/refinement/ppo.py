@@ -180,7 +180,11 @@ class RefinePPO(PPO):
             self._train_critic()
             self.logger.record("train/critic_warmup", 1)
             return
-        super().train()
+        if self.constraint is not None:
+            with self.constraint.expected_cost_in_loss(self):
+                super().train()
+        else:
+            super().train()
         self.logger.record("train/critic_warmup", 0)
         if self.bc is not None:
             stats = self.bc.update(self.num_timesteps, self.max_grad_norm)

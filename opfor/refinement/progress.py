@@ -6,7 +6,7 @@ import time
 
 from rich.console import Console
 
-from opfor.refinement.evaluation import EvalPoint
+from opfor.refinement.evaluation import EvalPoint, percent
 
 
 def eval_line(point: EvalPoint) -> str:
@@ -18,8 +18,12 @@ def eval_line(point: EvalPoint) -> str:
         f"friendly {s['friendly_kills']:4.1f}  walls {s['wall_hits']:4.1f}"
     )
     for name, r in point.rules.items():
-        rate = "n/a" if r["rate"] is None else f"{100 * r['rate']:.1f}%"
+        rate = percent(r["rate"])
+        if other := r.get("other"):
+            rate += f" ({other['mode']} {percent(other['rate'])})"
         line += f"  {name} {rate}{'' if r['passed'] else ' FAIL'}"
+    if "mean_other_mode" in s:
+        line += f"  other mode's mean {s['mean_other_mode']:.2f}"
     if "shield_override_rate" in s:
         line += f"  shield overrides {100 * s['shield_override_rate']:.2f}%"
     for name, c in point.constraint.items():
