@@ -280,43 +280,8 @@ def collect_round(
 
 
 def breaking_actions(checker, n_actions: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
-    """Per action, whether taking it now breaks a rule of ``checker`` (a DecisionChecker).
-
-    :meth:`DecisionChecker.would_break` of every action at once: one trace whose episodes are the
-    kept decisions, each followed by one candidate, so each rule is evaluated once, not per action.
-    """
-    from opfor.evaluate import EpisodeResult
-    from opfor.retention.trace import Trace
-
-    if not checker.rules:
-        return np.zeros(n_actions, bool)
-    rows = [*checker.rows][-(checker.memory - 1) :]
-    n = len(rows) + 1
-
-    def column(i: int, now, dtype) -> np.ndarray:
-        """Field ``i`` of the kept decisions, then ``now`` at the candidate's, once per candidate."""
-        return np.tile(np.array([*(r[i] for r in rows), now], dtype), n_actions)
-
-    actions = column(0, 0, np.int64).reshape(n_actions, n)
-    actions[:, -1] = np.arange(n_actions)
-    percept_names, action_names, label_names = checker.names
-    trace = Trace(
-        actions=actions.ravel(),
-        shadow=column(1, shadow, np.int64),
-        labels=column(2, label, np.int64),
-        percepts=np.tile(np.array([*(r[3] for r in rows), percepts], float), (n_actions, 1)),
-        events=column(4, 0, np.int64),
-        rewards=column(5, 0.0, float),
-        starts=np.arange(n_actions + 1, dtype=np.int64) * n,
-        episodes=[EpisodeResult(0, 0, 0, 0.0, 0, 0, 0, 0, 0, 0)] * n_actions,
-        percept_names=percept_names,
-        action_names=action_names,
-        label_names=label_names,
-    )
-    out = np.zeros(n_actions, bool)
-    for rule in checker.rules:
-        out |= rule.triggers_and_violations(trace)[1][n - 1 :: n]
-    return out
+    """Per action, whether taking it now breaks a rule of ``checker`` (a DecisionChecker)."""
+    return checker.breaking(n_actions, shadow, label, percepts).any(axis=1)
 
 
 def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_episodes: int) -> dict[str, Any]:

@@ -263,18 +263,31 @@ def test_the_correction_step_moves_probability_to_the_actions_that_keep_the_rule
 
 
 def test_clipped_expected_cost_is_the_weighted_probability_clipped_as_ppo_clips():
-    """Its value is sum_a w * pi(a); no gradient where pi fell below (1 - clip) * pi_old, the full
-    slope where it is inside the clip or above it."""
+    """Its value is sum_i w_i P(breaking rule i); no gradient where pi fell below (1 - clip) * pi_old,
+    the full slope where it is inside the clip or above it; the log form's slope is p / (1 - P)."""
     from opfor.refinement.constraint import clipped_expected_cost
 
     old = torch.tensor([[0.5, 0.3, 0.2], [0.5, 0.3, 0.2]])
-    weights = torch.tensor([[0.0, 2.0, 1.0], [0.0, 2.0, 1.0]])
+    # Rule 0 is broken by action 1, rule 1 by actions 1 and 2.
+    breaking = torch.tensor([[[0.0, 0.0], [1.0, 1.0], [0.0, 1.0]]] * 2)
+    weights = torch.tensor([1.0, 0.5])
     probs = torch.tensor([[0.5, 0.3, 0.2], [0.62, 0.2, 0.18]], requires_grad=True)
-    loss = clipped_expected_cost(probs, old, weights, clip=0.1)
+    loss = clipped_expected_cost(probs, old, breaking, weights, clip=0.1)
     # Row 2: action 1 fell to 0.2 < 0.27 (clipped at 0.27); action 2 at 0.18 is inside the clip.
-    assert loss.item() == pytest.approx(((2 * 0.3 + 0.2) + (2 * 0.27 + 0.18)) / 2)
+    assert loss.item() == pytest.approx(((0.3 + 0.5 * 0.5) + (0.27 + 0.5 * 0.45)) / 2)
     loss.backward()
-    np.testing.assert_allclose(probs.grad.numpy(), [[0.0, 1.0, 0.5], [0.0, 0.0, 0.5]])
+    np.testing.assert_allclose(probs.grad.numpy(), [[0.0, 0.75, 0.25], [0.0, 0.0, 0.25]])
+    probs.grad = None
+    log = clipped_expected_cost(probs, old, breaking, weights, clip=0.1, log=True)
+    assert log.item() == pytest.approx(
+        (-np.log(0.7) - 0.5 * np.log(0.5) - np.log(0.73) - 0.5 * np.log(0.55)) / 2, rel=1e-5
+    )
+    log.backward()
+    np.testing.assert_allclose(
+        probs.grad.numpy(),
+        [[0.0, (1 / 0.7 + 0.5 / 0.5) / 2, 0.5 / 0.5 / 2], [0.0, 0.0, 0.5 / 0.55 / 2]],
+        rtol=1e-5,
+    )
 
 
 def test_the_actions_priced_at_a_decision_are_those_that_break_the_rule_there():

@@ -68,6 +68,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--charge-back", "constraint.charge_back"),
     ("--correction", "constraint.correction"),
     ("--expected-cost", "constraint.expected_cost"),
+    ("--expected-cost-log", "constraint.expected_cost_log"),
     ("--constraint-margin", "constraint.margin"),
     ("--lambda-init", "constraint.lambda_init"),
     ("--lambda-max", "constraint.lambda_max"),

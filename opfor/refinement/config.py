@@ -191,6 +191,11 @@ class ConstraintConfig:
         "multipliers as a sampled break is in PPO's normalised advantage, under PPO's clip",
         min=0.0,
     )
+    expected_cost_log: bool = field(
+        False,
+        "the expected cost as -log(1 - P), P the probability of breaking a rule at the decision (the "
+        "log-probability of keeping it): full slope where the policy is sure of a breaking action",
+    )
     charge_back: int = field(
         0,
         "earlier decisions of the same episode charged too with a broken rule's cost (1: the decision "

@@ -35,16 +35,17 @@ at or below ``1 - threshold``. Once per rollout:
    1), which is where a clone's slips are: after an off-script turn it steps forward with
    certainty. The correction's cross-entropy has its full slope there;
 6. with ``constraint.expected_cost`` K > 0, PPO's own loss gains the rollout's **expected cost**:
-   at every decision, ``sum_a w(s, a) * pi(a | s)`` over the actions that would break a rule there
-   (``info["retention_breaking"]``), ``w`` = K * sum_i lambda_i [a breaks rule i] / (1 + sum lambda)
-   divided by the standard deviation of the mixed advantages, which is the weight a sampled break
-   has in PPO's normalised advantage (with cost discount 0, the sampled cost's policy gradient is
-   this term's gradient in expectation: K = 1 doubles the cost's pull and removes most of its noise).
-   A sampled break of the rule is rare (one or two a rollout of 2,048 decisions); the probability
-   the policy gives breaking actions is spread thin over hundreds of decisions, and only this
-   term sees all of it. It is clipped as PPO's surrogate is (:func:`clipped_expected_cost`: no
-   gradient once a probability fell below ``1 - clip`` of the rollout's) and joins the very loss
-   SB3 backpropagates (:meth:`RetentionConstraint.expected_cost_in_loss`), so PPO's gradient clip,
+   at every decision, ``sum_i w_i P_i(s)``, ``P_i`` the probability the policy gives the actions
+   that would break rule ``i`` there (``info["retention_breaking"]``) and ``w_i`` = K lambda_i /
+   (1 + sum lambda) divided by the standard deviation of the mixed advantages, the weight a sampled
+   break has in PPO's normalised advantage (with cost discount 0, the sampled cost's policy gradient
+   is this term's gradient in expectation: K = 1 doubles the cost's pull and removes its sampling
+   noise). A sampled break is rare (one or two a rollout of 2,048 decisions); this term sees every
+   decision where one was possible. With ``constraint.expected_cost_log`` a rule's term is
+   ``-log(1 - P_i)`` instead, whose slope does not vanish where the policy is sure of a breaking
+   action. It is clipped as PPO's surrogate is (:func:`clipped_expected_cost`: no gradient once a
+   probability fell below ``1 - clip`` of the rollout's) and joins the very loss SB3
+   backpropagates (:meth:`RetentionConstraint.expected_cost_in_loss`), so PPO's gradient clip,
    Adam and KL stop bound it with the rest of the update.
 
 The cost heads read the policy's base features *detached*: they learn beside the policy without
@@ -107,16 +108,28 @@ class PIDLagrangian:
 
 
 def clipped_expected_cost(
-    probs: torch.Tensor, old_probs: torch.Tensor, weights: torch.Tensor, clip: float
+    probs: torch.Tensor,
+    old_probs: torch.Tensor,
+    breaking: torch.Tensor,
+    rule_weights: torch.Tensor,
+    clip: float,
+    log: bool = False,
 ) -> torch.Tensor:
-    """Mean over decisions of ``sum_a weights * pi(a)``, clipped pessimistically as PPO's surrogate is.
+    """Mean over decisions of ``sum_i w_i * P_i``, ``P_i`` the probability of the actions that break
+    rule ``i`` (``breaking``: decisions x actions x rules), clipped pessimistically as PPO's surrogate is.
 
     Per action ``old * max(r, clip(r, 1 - clip, 1 + clip))`` with ``r = pi / old``, written without
     the division: a probability pushed below ``(1 - clip) * old`` gets no more gradient in this
-    update; one above ``(1 + clip) * old`` is pulled back with its full slope.
+    update; one above ``(1 + clip) * old`` is pulled back with its full slope. With ``log``, each
+    rule's term is ``-log(1 - P_i)`` (minus the log-probability of keeping it): its slope in a
+    breaking action's logit is that action's probability, where ``P_i``'s is ``p (1 - p)``, nothing
+    where the policy is sure of the break.
     """
     kept = torch.maximum(probs, torch.clamp(probs, (1.0 - clip) * old_probs, (1.0 + clip) * old_probs))
-    return (weights * kept).sum(-1).mean()
+    p_break = torch.einsum("na,nar->nr", kept, breaking)
+    if log:
+        p_break = -torch.log1p(-p_break.clamp(max=1.0 - 1e-6))
+    return (p_break * rule_weights).sum(-1).mean()
 
 
 class _AddToLoss(torch.autograd.Function):
@@ -192,8 +205,9 @@ class RetentionConstraint:
             # Which actions would break which rule, at every decision (info["retention_breaking"]).
             self.breaking = np.zeros((n_steps, n_envs, n_actions, len(rules)), bool)
         # Per decision, in SB3's flattened order: the expected cost's weight per action, pi_old.
-        self.action_weights: torch.Tensor | None = None
-        self.old_probs: torch.Tensor | None = None
+        self.log_cost = config.expected_cost_log
+        # For the next update, in SB3's flattened order: the breaking actions, pi_old, each rule's weight.
+        self.priced: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
         self.expected_losses: list[float] = []
         self.triggers = np.zeros(shape, np.float32)
         self.bootstrap = np.zeros(shape, np.float32)  # gamma * V_cost(terminal obs) at truncations
@@ -301,12 +315,12 @@ class RetentionConstraint:
     def _price_actions(
         self, policy, obs: np.ndarray, lambdas: np.ndarray, mixed_std: float
     ) -> np.ndarray | None:
-        """The expected cost's weights and pi_old for the next update; per rule, the rollout's
-        expected number of breaks (the probability its decisions gave breaking actions, summed)."""
-        self.action_weights = self.old_probs = None
+        """What the next update's expected cost needs; per rule, the rollout's expected number of
+        breaks (the probability its decisions gave the breaking actions, summed)."""
+        self.priced = None
         if self.expected_cost <= 0:
             return None
-        n_steps, n_envs, n_actions, _ = self.breaking.shape
+        n_steps, n_envs, n_actions, n_rules = self.breaking.shape
         with torch.no_grad():
             probs = torch.cat(
                 [
@@ -315,18 +329,16 @@ class RetentionConstraint:
                     ).distribution.probs
                     for i in range(0, len(obs), 1024)
                 ]
-            ).reshape(n_steps, n_envs, n_actions)
-        breaking = torch.from_numpy(self.breaking.astype(np.float32))
+            )
+        # SB3's swap_and_flatten order, row env * n_steps + t (obs is in buffer order, t * n_envs + env).
+        order = np.arange(n_steps * n_envs).reshape(n_steps, n_envs).T.ravel()
+        breaking = torch.from_numpy(self.breaking.reshape(-1, n_actions, n_rules)[order].astype(np.float32))
         scale = self.expected_cost / (1.0 + lambdas.sum())
         if self.normalize_advantage:
             scale /= mixed_std + 1e-8
-        weights = scale * (breaking * torch.from_numpy(lambdas.astype(np.float32))).sum(-1)
-
-        def flat(x: torch.Tensor) -> torch.Tensor:  # SB3's swap_and_flatten: row env * n_steps + t
-            return x.transpose(0, 1).reshape(n_steps * n_envs, n_actions)
-
-        self.action_weights, self.old_probs = flat(weights), flat(probs)
-        return (probs[..., None] * breaking).sum(dim=(0, 1, 2)).numpy()
+        self.priced = (breaking, probs[order], torch.from_numpy((scale * lambdas).astype(np.float32)))
+        in_buffer_order = torch.from_numpy(self.breaking.reshape(-1, n_actions, n_rules).astype(np.float32))
+        return torch.einsum("na,nar->r", probs, in_buffer_order).numpy()
 
     @contextmanager
     def expected_cost_in_loss(self, model) -> Iterator[None]:
@@ -335,12 +347,12 @@ class RetentionConstraint:
         The rollout buffer's ``_get_samples`` is watched for the minibatch's rows, and the policy's
         ``evaluate_actions`` returns values that carry the term into SB3's backward pass.
         """
-        if self.action_weights is None:
+        if self.priced is None:
             yield
             return
         policy, buf = model.policy, model.rollout_buffer
         clip = float(model.clip_range(model._current_progress_remaining))
-        weights, old = self.action_weights, self.old_probs
+        breaking, old, rule_weights = self.priced
         rows: list[np.ndarray] = []
         get_samples, evaluate_actions = buf._get_samples, policy.evaluate_actions
 
@@ -352,7 +364,7 @@ class RetentionConstraint:
             values, log_prob, entropy = evaluate_actions(obs, actions)
             at = torch.as_tensor(rows[0])
             probs = policy.get_distribution(obs).distribution.probs
-            extra = clipped_expected_cost(probs, old[at], weights[at], clip)
+            extra = clipped_expected_cost(probs, old[at], breaking[at], rule_weights, clip, self.log_cost)
             self.expected_losses.append(extra.item())
             return _AddToLoss.apply(values, extra), log_prob, entropy
 
