@@ -160,6 +160,43 @@ def test_gate_without_a_passing_point_says_so():
     assert "no evaluation point meets every --retain requirement" in sel.reason
 
 
+def test_gate_in_both_modes_refuses_a_point_whose_other_mode_breaks_the_rule():
+    def point(steps: int, mean: float, argmax: float, sampled: float) -> EvalPoint:
+        p = _point(steps, mean, argmax, threshold=0.98)
+        r = p.rules["reload-on-forward"]
+        other = {"mode": "sampled", "rate": sampled, "triggers": 250, "passed": sampled >= 0.98}
+        r["other"], r["passed_in_mode"], r["passed"] = other, r["passed"], r["passed"] and other["passed"]
+        return p
+
+    points = [point(0, 50, 1.0, 0.984), point(25, 56, 0.996, 0.971), point(50, 53, 0.97, 0.99)]
+    sel = choose(points, "best")
+    assert sel.point.steps == 0 and sel.gate_passed
+    assert "step 25 (reload-on-forward (sampled) 97.1% < 98.0%)" in sel.reason
+    assert points[2].failures == ["reload-on-forward 97.0% < 98.0%"]
+
+
+def test_evaluation_points_in_both_modes(tiny, tmp_path):
+    """--gate-both-modes: each point plays the episodes sampled beside argmax, on the line and in the csv."""
+    from opfor.refinement.evaluation import Evaluator
+
+    behavior, rules = _rules(FSM)
+    rule = [r for r in rules if r.name == "reload-on-forward"]
+    policy = load_run(tiny.good).policy
+    summary, verdicts = Evaluator(ARENA, 2, 0, behavior, rule, True, both_modes=True)(policy, tiny.good)
+    sampled_summary, sampled = Evaluator(ARENA, 2, 0, behavior, rule, False)(policy, tiny.good)
+    v = verdicts["reload-on-forward"]
+    assert v["other"]["mode"] == "sampled" and v["other"]["rate"] == sampled["reload-on-forward"]["rate"]
+    assert summary["mean_other_mode"] == sampled_summary["mean"]
+    assert v["passed"] == (v["passed_in_mode"] and sampled["reload-on-forward"]["passed"])
+    cfg = quick(
+        steps=1024, retain__rules=["reload-on-forward>=0.5"], retain__constrain=False, eval__both_modes=True
+    )
+    run = refine(tiny.good, tmp_path / "b", cfg, progress=False, lines=False)
+    header = (run.path / "evaluations.csv").read_text().splitlines()[0].split(",")
+    assert {"mean_return_other_mode", "rate_other_mode:reload-on-forward"} <= set(header)
+    assert run.metrics["evaluations"][0]["rules"]["reload-on-forward"]["other"]["mode"] == "sampled"
+
+
 def test_without_requirements_best_return_ties_to_earliest():
     sel = choose([_point(0, 30), _point(10, 40), _point(20, 40)], "best")
     assert sel.point.steps == 10 and sel.gate_passed and sel.rejected == []

@@ -11,7 +11,10 @@ for when a shot was fired since the last reload and charges 2 for when none was
 takes, so the return a rule-keeping version of the trajectory could reach is at most
 ``return - forced cost``. ``kept_unseen`` counts the kept starts whose reload left the
 observation unchanged: there a one-observation policy saw the same input at the reload and at
-the forward step. One line per source, ``name metric=value ...``.
+the forward step. ``rule_rate_lo`` and ``rule_rate_hi`` bound the rule's rate with a 95% bootstrap
+over the episodes (a policy's breaks come in bursts, one episode dithering at an obstacle, so the
+episodes, not the forward starts, are the independent draws). One line per source,
+``name metric=value ...``.
 """
 
 from __future__ import annotations
@@ -72,6 +75,10 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
     mean = {k: float(np.mean([e[k] for e in per_episode])) for k in per_episode[0]}
     starts = sum(e["starts"] for e in per_episode)
     mean["rule_rate"] = sum(e["kept"] for e in per_episode) / starts if starts else float("nan")
+    kept, started = (np.array([e[k] for e in per_episode]) for k in ("kept", "starts"))
+    draws = np.random.default_rng(0).integers(len(per_episode), size=(2000, len(per_episode)))
+    rates = kept[draws].sum(1) / np.maximum(1, started[draws].sum(1))
+    mean["rule_rate_lo"], mean["rule_rate_hi"] = (float(q) for q in np.quantile(rates, [0.025, 0.975]))
     mean["return_if_kept_at_most"] = mean["return"] - mean["forced_cost"]
     return mean
 
@@ -87,7 +94,7 @@ def main(argv: list[str]) -> int:
     for spec in args.sources:
         m = measure(spec, args.episodes, args.seed, args.sampled)
         mode = "sampled" if args.sampled else "argmax"
-        print(f"forced_reloads source={spec} mode={mode} " + " ".join(f"{k}={v:.2f}" for k, v in m.items()))
+        print(f"forced_reloads source={spec} mode={mode} " + " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items()))
     return 0
 
 
