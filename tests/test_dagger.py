@@ -398,6 +398,39 @@ def test_the_rule_loss_moves_probability_off_the_actions_that_break_a_rule(spars
     assert mass[20.0] < 0.85 * mass[0.0], mass
 
 
+def test_the_rule_loss_is_the_weighted_log_mass_off_the_breaking_actions(sparse):
+    """batch_loss's rule term against a hand computation on a tiny batch."""
+    import torch.nn.functional as F
+
+    from opfor.clone import Batch, batch_loss
+
+    policy = load_run(sparse.clone).policy
+    torch.manual_seed(0)
+    windows = torch.randn(5, 1, policy.observation_space.shape[-1])
+    actions, returns = torch.tensor([[0], [1], [2], [3], [1]]), torch.randn(5, 1)
+    mask = torch.tensor([[True], [True], [True], [True], [False]])
+    n = policy.action_space.n
+    breaking = np.zeros((9, n), bool)
+    breaking[3, 1] = True  # row 3: one action breaks a rule
+    breaking[4, [0, 2]] = True  # row 4: two do
+    breaking[5] = True  # row 5: every action breaks one, so no choice is asked for
+    breaking[7, 1] = True  # row 7: risky, but its position is masked out
+    rows = np.array([[2], [3], [4], [5], [7]])
+    batch = Batch(windows, actions, returns, mask, rows)
+    with torch.no_grad():
+        plain, ce, vf, _ = batch_loss(policy, batch, 0.5)
+        with_rules, *_ = batch_loss(policy, batch, 0.5, (breaking, 3.0))
+        logits, values = policy.sequence_outputs(windows, value_through_base=False, last=1)
+    p = torch.softmax(logits[:, 0].double(), -1).numpy()
+    kept = [np.log(p[1][~breaking[3]].sum()), np.log(p[2][~breaking[4]].sum())]
+    assert float(ce) == pytest.approx(float(F.cross_entropy(logits[:4, 0], actions[:4, 0])), rel=1e-5)
+    assert float(vf) == pytest.approx(float(F.mse_loss(values[:4, 0], returns[:4, 0])), rel=1e-5)
+    assert float(plain) == pytest.approx(float(ce) + 0.5 * float(vf), rel=1e-5)
+    # Summed over the two risky labelled rows, divided by the batch's 4 labelled steps.
+    assert float(with_rules - plain) == pytest.approx(-3.0 * sum(kept) / 4, rel=1e-4)
+    assert float(with_rules - plain) > 0
+
+
 def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse, tmp_path):
     import opfor.dagger as dagger
     from opfor.clone import CloneConfig
