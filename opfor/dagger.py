@@ -501,7 +501,12 @@ def dagger_clone(
     """``opfor clone --dagger``: the first fit, then ``dagger.rounds`` rounds (module doc); the run."""
     from opfor.clone import CloneConfig, clone
     from opfor.policies import PolicyConfig, load_run
+    from opfor.threads import use_torch_threads
 
+    # The checks and rounds ask for one action at a time; a fit 0 copied in (or resumed) runs them
+    # before any refit sets the threads, and with every core's threads they waited for each other
+    # (320 decisions/s against 3,000 on one thread, at load 11).
+    use_torch_threads(threads)
     dagger = dagger or DaggerConfig()
     checked = (
         ("actions", dagger.actions, ACTION_MODES),

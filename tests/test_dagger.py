@@ -166,6 +166,29 @@ def test_an_earlier_fit_with_higher_agreement_is_the_run_and_refinement_can_read
     assert plan.dataset.sha256 == record["sha256"]
 
 
+def test_a_copied_fit_0_is_checked_on_one_thread(sparse, tmp_path, monkeypatch):
+    """The checks and rounds of a fit 0 copied in run before any refit sets torch's threads."""
+    import opfor.dagger as dagger
+
+    seen = []
+
+    def check(run, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return {"agreement": 1.0, "rules": {}, "returns": {"mean": 0.0, "min": 0.0}}
+
+    monkeypatch.setattr(dagger, "closed_loop", check)
+    out = tmp_path / "run"
+    shutil.copytree(sparse.clone, out / "dagger" / "fit-0")
+    torch.set_num_threads(2)
+    try:
+        dagger.dagger_clone(
+            sparse.dataset, out, sparse.policy, dagger=dagger.DaggerConfig(), resume=True, log=lambda _: None
+        )
+    finally:
+        torch.set_num_threads(1)
+    assert seen == [1]
+
+
 def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
     from opfor.clone import WindowSource, epoch_batches
     from opfor.dagger import add_round, collect_round, recorded_behavior, round_repeats
