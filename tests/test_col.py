@@ -232,6 +232,36 @@ def test_the_independent_q_filter_judges_with_the_critic_the_actor_does_not_clim
         CoL("MlpPolicy", gym.make("Pendulum-v1"), pendulum_demos(1), q_filter_independent=True, **TINY)
 
 
+def test_the_q_filter_margin_falls_to_zero_over_its_decay_once_the_filter_is_fully_on():
+    model = CoL(
+        "MlpPolicy",
+        gym.make("Pendulum-v1"),
+        pendulum_demos(1),
+        seed=5,
+        q_filter=True,
+        q_filter_warmup=100,
+        q_filter_margin=0.5,
+        q_filter_margin_decay=200,
+        **TINY,
+    )
+    batch = model.table.batch(np.arange(8))  # expert rows only
+    obs, act = batch.observations, batch.actions
+    with th.no_grad():
+        pi = model.actor(obs)
+        q_expert, q_actor = model.critic.q1_forward(obs, act), model.critic.q1_forward(obs, pi)
+
+    def by_hand(share: float) -> float:
+        keep = q_expert + share * q_expert.abs().mean() > q_actor
+        return (((pi - act) ** 2) * keep).mean().item()
+
+    assert by_hand(0.5) != pytest.approx(by_hand(0.0))  # the margin keeps rows on this seed
+    for steps, share in ((100, 0.5), (200, 0.25), (300, 0.0), (400, 0.0)):
+        model.num_timesteps = steps
+        assert model.losses(batch, online=True)["bc"].item() == pytest.approx(by_hand(share), rel=1e-5)
+    model.q_filter_margin_decay = 0  # no decay: the margin stays
+    assert model.losses(batch, online=True)["bc"].item() == pytest.approx(by_hand(0.5), rel=1e-5)
+
+
 def test_a_critic_warmup_keeps_the_pretrained_actor_while_the_critic_and_targets_learn():
     model = CoL(
         "MlpPolicy",

@@ -12,7 +12,7 @@ from col_helpers import lander_demos, pendulum_demos
 from opfor.cli import main
 from opfor.col.compare import compare_runs
 from opfor.col.methods import METHODS
-from opfor.col.train import make_model, read_rows, train_run, write_json, write_rows
+from opfor.col.train import make_model, read_episode_returns, read_rows, train_run, write_json, write_rows
 from opfor.errors import OpforError
 
 # Tiny networks and batches, so that a few hundred steps of every method take seconds.
@@ -74,6 +74,10 @@ def test_an_interrupted_run_resumes_from_its_checkpoint(tmp_path):
     train_run("Pendulum-v1", "col", run, steps=800, resume=True, **kw)
     rows = read_rows(run / "evaluations.csv")
     assert [r["steps"] for r in rows] == [0, 200, 400, 600, 800]
+    episodes = read_episode_returns(run / "episode_returns.csv")  # each point's episodes, kept on resume
+    assert list(episodes) == [0, 200, 400, 600, 800]
+    means = [r["mean_return"] for r in rows]
+    assert [episodes[r["steps"]].mean() for r in rows] == pytest.approx(means, abs=1e-3)
     state = json.loads((run / "checkpoint" / "state.json").read_text())
     assert state["pretrained_updates"] == 20  # pre-training is not redone
     assert state["updates"] == first["updates"] + 8 * 5  # the resumed part trained, a burst per 50 steps

@@ -122,6 +122,8 @@ class CoL(DemoOffPolicyAlgorithm):
         does not climb (needs ``n_critics`` ≥ 2), instead of the first, which it does
     :param q_filter_margin: the actor's action must beat the expert's by this share of the rows'
         mean |Q(s, a)| before the BC loss lets go of a row (0: any margin, Nair et al.'s filter)
+    :param q_filter_margin_decay: environment steps over which that margin falls linearly to 0,
+        from the step at which the filter is fully on (0: the margin stays for the whole run)
     :param critic_warmup: environment steps after pre-training in which only the critic learns: the
         actor stays the pre-trained one until the critic has seen its own states (0: none)
     """
@@ -172,6 +174,7 @@ class CoL(DemoOffPolicyAlgorithm):
         q_filter_warmup: int = 0,
         q_filter_independent: bool = False,
         q_filter_margin: float = 0.0,
+        q_filter_margin_decay: int = 0,
         critic_warmup: int = 0,
         policy_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
@@ -226,6 +229,7 @@ class CoL(DemoOffPolicyAlgorithm):
         self.random_warmup = random_warmup
         self.q_filter, self.q_filter_warmup = q_filter, q_filter_warmup
         self.q_filter_independent, self.q_filter_margin = q_filter_independent, q_filter_margin
+        self.q_filter_margin_decay = q_filter_margin_decay
         self.critic_warmup = critic_warmup
         self.pretrained_updates = 0  # pre-training updates done (a resumed run does not redo them)
         self._init_memories()
@@ -331,11 +335,11 @@ class CoL(DemoOffPolicyAlgorithm):
                             q_actor = self.critic(obs[rows], pi[rows])[-1]
                     else:
                         q_actor = q_pi[rows].detach()
-                    margin = self.q_filter_margin * q_expert.abs().mean()
-                    keep = (q_expert + margin > q_actor).to(sq.dtype)
-                    out["q_filter_kept"] = keep.mean()
                     # A critic fresh from pre-training has seen only expert actions: ease the filter in.
                     eased = self.num_timesteps - self.critic_warmup
+                    margin = self._filter_margin(eased - self.q_filter_warmup) * q_expert.abs().mean()
+                    keep = (q_expert + margin > q_actor).to(sq.dtype)
+                    out["q_filter_kept"] = keep.mean()
                     rest = 1.0 - eased / self.q_filter_warmup if self.q_filter_warmup else 0.0
                     if rest > 0:
                         keep = keep + (1.0 - keep) * rest
@@ -358,6 +362,13 @@ class CoL(DemoOffPolicyAlgorithm):
                 out["a"] = zero
         out["actor"], out["critic"] = actor_loss, critic_loss
         return out
+
+    def _filter_margin(self, since_full: int) -> float:
+        """The Q-filter's margin ``since_full`` environment steps after the filter is fully on."""
+        if not self.q_filter_margin_decay:
+            return self.q_filter_margin
+        left = 1.0 - max(since_full, 0) / self.q_filter_margin_decay
+        return self.q_filter_margin * max(left, 0.0)
 
     def _target_q(self, next_obs: th.Tensor) -> th.Tensor:
         """Q'(s', π'(s')) (TD3's smoothing noise on π'(s') if set; the minimum over the critics)."""

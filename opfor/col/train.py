@@ -7,6 +7,9 @@ A run directory holds:
 - ``evaluations.csv``: one row per evaluation point (environment steps, updates, wall seconds,
   mean/std/min/max return over the same seeded episodes every time); the row at step 0 is the
   pre-trained policy;
+- ``episode_returns.csv``: the same points, each evaluation episode's return (``steps`` and one
+  column per episode, in the order of their reset seeds), so a run scored on more episodes can be
+  read on its first ones too;
 - ``pretrained.zip`` and ``policy.zip``: SB3 saves (``CoL.load``, and ``TD3.load`` for the
   deterministic-actor methods, read them); ``tb/``: TensorBoard logs;
 - ``checkpoint/``: the model, both memories and the counters at the last evaluation point, from
@@ -106,6 +109,22 @@ def write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
     _atomic_bytes(path, lambda f: f.write(text.getvalue().encode()))
 
 
+def write_episode_returns(path: Path, rows: list[dict[str, Any]], returns: list[list[float]]) -> None:
+    """``episode_returns.csv`` rewritten atomically: each point's steps and its episodes' returns."""
+    text = io.StringIO()
+    w = csv.writer(text)
+    w.writerow(["steps", *(f"episode_{k}" for k in range(len(returns[0]) if returns else 0))])
+    w.writerows([row["steps"], *(round(r, 3) for r in rets)] for row, rets in zip(rows, returns, strict=True))
+    _atomic_bytes(path, lambda f: f.write(text.getvalue().encode()))
+
+
+def read_episode_returns(path: Path) -> dict[int, np.ndarray]:
+    """Each evaluation point's episode returns from ``episode_returns.csv``, by environment steps."""
+    with open(path) as f:
+        lines = list(csv.reader(f))[1:]
+    return {int(line[0]): np.array([float(v) for v in line[1:]]) for line in lines}
+
+
 def read_rows(path: Path) -> list[dict[str, Any]]:
     """The evaluation rows of ``evaluations.csv`` (numbers as numbers)."""
     with open(path) as f:
@@ -169,6 +188,7 @@ class Evaluator:
     path: Path
     rows: list[dict[str, Any]]
     started: float  # perf_counter at the run's start, less the seconds of earlier sessions
+    returns: list[list[float]] | None  # each row's episode returns (None: a run from before the file)
 
     def __call__(self, model) -> dict[str, Any]:
         """Evaluate now; append and write the row."""
@@ -185,6 +205,9 @@ class Evaluator:
         }
         self.rows.append(row)
         write_rows(self.path, self.rows)
+        if self.returns is not None:
+            self.returns.append(returns.tolist())
+            write_episode_returns(self.path.with_name("episode_returns.csv"), self.rows, self.returns)
         return row
 
 
@@ -395,11 +418,15 @@ def train_run(
         model.set_random_seed(seed + int(state["steps"]))
         model._rng = np.random.default_rng([seed, int(state["steps"])])
         rows = read_rows(run / "evaluations.csv")[: state["evaluations"]]
+        returns = None  # a run started before episode_returns.csv existed goes on without it
+        if (run / "episode_returns.csv").is_file():
+            episodes = read_episode_returns(run / "episode_returns.csv")
+            returns = [episodes[row["steps"]].tolist() for row in rows]
         started = time.perf_counter() - float(state["seconds"])
         remaining = steps - int(state["steps"])
     else:
         model = make_model(spec, env, demonstrations, seed, overrides, paper=paper, task=task)
-        rows, started, remaining = [], time.perf_counter(), steps
+        rows, returns, started, remaining = [], [], time.perf_counter(), steps
         write_json(
             run / "run.json",
             {
@@ -423,7 +450,7 @@ def train_run(
     from stable_baselines3.common.logger import configure
 
     model.set_logger(configure(tb, ["tensorboard"]))
-    evaluator = Evaluator(eval_envs, seeds, run / "evaluations.csv", rows, started)
+    evaluator = Evaluator(eval_envs, seeds, run / "evaluations.csv", rows, started, returns)
     with _Display(steps, progress, print_lines, method, task) as display:
         if spec.uses_demos and model.pretrained_updates < model.pretrain_steps:
             model.pretrain(on_update=display.pretrain)
