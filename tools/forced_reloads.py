@@ -94,7 +94,8 @@ def main(argv: list[str]) -> int:
     for spec in args.sources:
         m = measure(spec, args.episodes, args.seed, args.sampled)
         mode = "sampled" if args.sampled else "argmax"
-        print(f"forced_reloads source={spec} mode={mode} " + " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items()))
+        figures = " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items())
+        print(f"forced_reloads source={spec} mode={mode} {figures}")
     return 0
 
 
