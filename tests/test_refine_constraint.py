@@ -528,3 +528,7 @@ def test_forced_reloads_prices_nothing_for_the_machine_and_counts_its_starts():
     assert m["starts"] > 10 and m["kept"] == m["starts"] and m["broken"] == 0 and m["rule_rate"] == 1.0
     assert m["forced_cost"] == 0.0 and m["return_if_kept_at_most"] == m["return"]
     assert 0 < m["kept_unseen"] < m["kept"] and m["wasted_reloads"] > 0
+    # What the return is made of, from the arena's events and rewards.
+    made_of = m["kills"] + m["paid_reloads"] - 2 * (m["misses"] + m["wasted_reloads"])
+    assert m["return"] == pytest.approx(made_of - 4 * m["friendly_kills"] - 10 * m["wall_hits"])
+    assert 0 < m["kills"] <= 50 and m["rule_rate_lo"] <= m["rule_rate"] <= m["rule_rate_hi"]

@@ -11,7 +11,8 @@ for when a shot was fired since the last reload and charges 2 for when none was
 takes, so the return a rule-keeping version of the trajectory could reach is at most
 ``return - forced cost``. ``kept_unseen`` counts the kept starts whose reload left the
 observation unchanged: there a one-observation policy saw the same input at the reload and at
-the forward step. ``rule_rate_lo`` and ``rule_rate_hi`` bound the rule's rate with a 95% bootstrap
+the forward step. ``kills``, ``paid_reloads``, ``misses``, ``friendly_kills`` and ``wall_hits`` count what the
+return is made of. ``rule_rate_lo`` and ``rule_rate_hi`` bound the rule's rate with a 95% bootstrap
 over the episodes (a policy's breaks come in bursts, one episode dithering at an obstacle, so the
 episodes, not the forward starts, are the independent draws). One line per source,
 ``name metric=value ...``.
@@ -25,10 +26,27 @@ import sys
 import numpy as np
 
 from opfor.arena import ACTIONS, ArenaConfig
+from opfor.arena.killbox import (
+    EVENT_DRY_FIRE,
+    EVENT_FRIENDLY_KILL,
+    EVENT_KILL,
+    EVENT_MISS,
+    EVENT_RELOAD,
+    EVENT_WALL_HIT,
+)
 from opfor.evaluate import rollout
 from opfor.retention.check import load_source
 
 FORWARD, RELOAD = ACTIONS.index("forward"), ACTIONS.index("reload")
+# What the return is made of, counted per episode from the arena's events: kills (+1), reloads after
+# a shot (+1), shots that hit nothing or an empty magazine (-2), allies shot (-4), walls walked into (-10).
+EVENT_COUNTS = {
+    "kills": EVENT_KILL,
+    "paid_reloads": EVENT_RELOAD,
+    "misses": EVENT_MISS | EVENT_DRY_FIRE,
+    "friendly_kills": EVENT_FRIENDLY_KILL,
+    "wall_hits": EVENT_WALL_HIT,
+}
 
 
 def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, float]:
@@ -54,6 +72,9 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
                 counts["forced_cost"] += -1.0 if shot_since_reload else 2.0
         if action == RELOAD and not shot_since_reload:
             counts["wasted_reloads"] += 1
+        events = int(env.unwrapped.last_events)
+        for name, bits in EVENT_COUNTS.items():
+            counts[name] += bool(events & bits)
         counts["return"] += reward
         prev[0] = action
         prev_obs[0] = obs.copy()
@@ -63,6 +84,7 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
             if counts:
                 per_episode.append(dict(counts))
             counts.update(starts=0, kept=0, kept_unseen=0, broken=0, forced_cost=0.0, wasted_reloads=0)
+            counts.update(dict.fromkeys(EVENT_COUNTS, 0))
             counts["return"] = 0.0
             prev[0] = -1
             source.agent.reset()
