@@ -456,12 +456,13 @@ def kept_fit(fits: list[dict[str, Any]], keep: str) -> int:
         return len(fits) - 1
     if keep == "best":
         return int(np.argmax([f["agreement"] for f in fits]))
-
-    def lowest_sampled_rate(f: dict[str, Any]) -> float:
-        rates = [r for r in f["sampled"]["rules"].values() if r is not None]
-        return min(rates, default=1.0)
-
     return max(range(len(fits)), key=lambda k: (lowest_sampled_rate(fits[k]), fits[k]["agreement"]))
+
+
+def lowest_sampled_rate(check: dict[str, Any]) -> float:
+    """The lowest retention rate of a fit's sampled check (rules that never triggered left out)."""
+    rates = [r for r in check["sampled"]["rules"].values() if r is not None]
+    return min(rates, default=1.0)
 
 
 def round_line(fit: int, check: dict[str, Any], data: RoundData | None = None) -> str:
@@ -627,8 +628,12 @@ def dagger_clone(
     kept = kept_fit(state["fits"], dagger.keep)
     run = load_run(work / f"fit-{kept}")
     if kept != dagger.rounds:
-        why = {"best": "the highest closed-loop agreement", "rules": "the highest sampled retention"}
-        log(f"dagger: kept fit {kept}, {why[dagger.keep]} ({100 * state['fits'][kept]['agreement']:.1f}%)")
+        chosen = state["fits"][kept]
+        why = {
+            "best": f"the highest closed-loop agreement ({100 * chosen['agreement']:.1f}%)",
+            "rules": f"the highest lowest sampled retention rate ({100 * lowest_sampled_rate(chosen):.1f}%)",
+        }
+        log(f"dagger: kept fit {kept}, {why[dagger.keep]}")
     metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), "kept_fit": kept, **state}}
     metrics["dagger"]["seconds"] = time.perf_counter() - started
     # run.json last: a run dir with run.json is a finished run.

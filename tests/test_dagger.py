@@ -454,7 +454,7 @@ def test_the_rule_loss_is_the_weighted_log_mass_off_the_breaking_actions(sparse)
     assert float(with_rules - plain) > 0
 
 
-def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse, tmp_path):
+def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse, tmp_path, monkeypatch):
     import opfor.dagger as dagger
     from opfor.clone import CloneConfig
 
@@ -464,6 +464,16 @@ def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse
     # A rule that never triggered (None) does not rank; ties on the lowest rate go to agreement.
     fits = [fit(0.99, 0.97, None), fit(0.98, 0.99, 1.0), fit(0.995, 0.99, 0.98), fit(0.97, 0.99, 1.0)]
     assert [dagger.kept_fit(fits, k) for k in ("best", "last", "rules")] == [2, 3, 1]
+    measured = dagger.closed_loop
+
+    def refit_breaks_more(run, *args, **kwargs):
+        check = measured(run, *args, **kwargs)
+        # The clone's sampled play keeps every rule 90% of the time, the refit's half of the time.
+        rate = 0.9 if Path(run.path).name == "fit-0" else 0.5
+        check["sampled"]["rules"] = {name: rate for name in check["sampled"]["rules"]}
+        return check
+
+    monkeypatch.setattr(dagger, "closed_loop", refit_breaks_more)
     lines: list[str] = []
     cfg = dagger.DaggerConfig(rounds=1, episodes=2, eval_episodes=2, keep="rules")
     run = dagger.dagger_clone(
@@ -477,4 +487,7 @@ def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse
     )
     checks = run.metrics["dagger"]["fits"]
     assert all(0 <= c["sampled"]["agreement"] <= 1 for c in checks) and "| sampled: closed-loop" in lines[0]
-    assert run.metrics["dagger"]["kept_fit"] == dagger.kept_fit(checks, "rules")
+    assert run.metrics["dagger"]["kept_fit"] == 0
+    kept = (tmp_path / "run" / "dagger" / "fit-0" / "policy.safetensors").read_bytes()
+    assert (tmp_path / "run" / "policy.safetensors").read_bytes() == kept
+    assert lines[-1] == "dagger: kept fit 0, the highest lowest sampled retention rate (90.0%)"

@@ -109,6 +109,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=3100)
     p.add_argument("--argmax", action="store_true", help="RUN0 plays its most probable actions")
     args = p.parse_args(argv)
+    from opfor.threads import use_torch_threads
+
+    use_torch_threads()  # the rollout asks for one action at a time: more threads only wait
     states = collect(args.states_of, args.behavior, args.episodes, args.seed, not args.argmax)
     for run in args.runs:
         m, top = score(run, states, args.episodes)
