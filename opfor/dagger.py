@@ -629,11 +629,11 @@ def dagger_clone(
     run = load_run(work / f"fit-{kept}")
     if kept != dagger.rounds:
         chosen = state["fits"][kept]
-        why = {
-            "best": f"the highest closed-loop agreement ({100 * chosen['agreement']:.1f}%)",
-            "rules": f"the highest lowest sampled retention rate ({100 * lowest_sampled_rate(chosen):.1f}%)",
-        }
-        log(f"dagger: kept fit {kept}, {why[dagger.keep]}")
+        if dagger.keep == "rules":
+            why = f"the highest lowest sampled retention rate ({100 * lowest_sampled_rate(chosen):.1f}%)"
+        else:
+            why = f"the highest closed-loop agreement ({100 * chosen['agreement']:.1f}%)"
+        log(f"dagger: kept fit {kept}, {why}")
     metrics = {**run.metrics, "dagger": {"config": dagger.to_dict(), "kept_fit": kept, **state}}
     metrics["dagger"]["seconds"] = time.perf_counter() - started
     # run.json last: a run dir with run.json is a finished run.
