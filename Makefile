@@ -28,7 +28,7 @@ demo: $(STAMP)
 	$(BIN)/opfor run behaviors/killbox_fsm.yaml --episodes 5 --seed 0
 	rm -rf $(DEMO)
 	$(BIN)/opfor record behaviors/killbox_fsm.yaml --out $(DEMO)/fsm-small --steps 400000 --workers 2
-	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 3 \
+	$(BIN)/opfor clone $(DEMO)/fsm-small --policy mlp-fs --out $(DEMO)/clone --epochs 5 \
 		--dagger 1 --dagger-episodes 30 --dagger-epochs 2
 	# PPO under the reload-on-forward constraint (docs/refinement.md); exit 3 would mean that no
 	# evaluation point kept the rule: the run is written anyway and the demo goes on.

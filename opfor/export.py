@@ -12,8 +12,9 @@ window rule:
 
 The file's metadata (``opfor.*`` keys) records frames, obs_dim, the action names and the rule.
 
-An ``mlp-fs`` policy with a frame encoder (``frame_features``) also gets ``NAME.step.onnx``: inputs
-``observation`` ``(batch, obs_dim)`` and ``past`` ``(batch, frames - 1, frame_features)``, the codes
+An ``mlp-fs`` policy with a frame encoder (``frame_features``; mlp-fs's default) also gets
+``NAME.step.onnx``: inputs ``observation`` ``(batch, obs_dim)`` and ``past`` ``(batch, frames - 1,
+frame_features)``, the codes
 of the window's older frames (oldest first; before the episode's first observation, the code of
 a zero observation); outputs ``action``, ``probs``, ``value`` and ``code``, the new frame's code
 (its ``opfor.frame_code`` key gives the width). Each frame is encoded once, when it arrives.

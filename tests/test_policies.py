@@ -21,6 +21,7 @@ from opfor.export import export_onnx, onnx_actions
 from opfor.policies import (
     KINDS,
     HistoryWrapper,
+    OpforPolicy,
     PolicyAgent,
     PolicyConfig,
     build_policy,
@@ -222,6 +223,28 @@ def test_saved_and_loaded_policies_act_identically(runs, kind):
     assert a == b
 
 
+def test_raw_window_runs_saved_before_the_frame_encoder_load_as_they_were(dataset, tmp_path):
+    """mlp-fs defaults to a 32-feature frame encoder, yet a raw-window run keeps its network: one
+    saved with ``frame_features`` 0, and one saved before the key existed, act as they were saved."""
+    assert PolicyConfig(kind="mlp-fs").resolved().frame_features == 32
+    assert PolicyConfig(kind="mlp").resolved().frame_features == 0
+    raw = PolicyConfig(kind="mlp-fs", frames=6, frame_features=0, **TINY)
+    run = clone(dataset, tmp_path / "raw", raw, CloneConfig(epochs=1, batch_size=256), progress=False)
+    desc = json.loads((run.path / "policy.json").read_text())
+    assert desc["policy"]["frame_features"] == 0
+    del desc["policy"]["frame_features"]
+    (run.path / "policy.json").write_text(json.dumps(desc))
+    loaded = load_run(run.path)
+    assert loaded.policy_config.frame_features == 0 and loaded.policy.features_extractor.encoder is None
+    windows = torch.rand(16, run.frames, OBS_DIM)
+    ref = run.policy.logits_and_values(windows)[0]
+    torch.testing.assert_close(loaded.policy.logits_and_values(windows)[0], ref)
+    # PPO.load rebuilds from the zip's policy_kwargs the same way.
+    old_kwargs = {k: v for k, v in raw.to_dict().items() if k != "frame_features"}
+    rebuilt = OpforPolicy(run.policy.observation_space, run.policy.action_space, lambda _: 0.0, old_kwargs)
+    assert rebuilt.features_extractor.encoder is None
+
+
 def test_policy_agent_rollout_matches_the_wrapper(runs):
     """PolicyAgent (eval, inspection) and HistoryWrapper (refinement) feed the policy the same windows."""
     run = runs["gpt2"]
@@ -344,14 +367,17 @@ def test_clone_eval_export_commands(dataset, tmp_path, capsys):
     assert main(["eval", str(FSM), "--episodes", "1"]) == 0
     assert "median" in capsys.readouterr().out
 
+    # mlp-fs codes each frame by default: its export has the per-decision graph; the raw window's has not.
+    assert load_run(out).policy_config.frame_features == 32
     assert main(["export", str(out), "--onnx", str(tmp_path / "p.onnx"), "--check-steps", "50"]) == 0
     printed = capsys.readouterr().out
-    assert "at 50 of 50 decisions" in printed and "per-decision graph" not in printed
-    coded = tmp_path / "coded"
-    args = ["clone", str(dataset.path), "--policy", "mlp-fs", "--frames", "3", "--frame-features", "4"]
-    assert main([*args, "--out", str(coded), "--epochs", "1", "--hidden", "32", "--no-progress"]) == 0
-    assert main(["export", str(coded), "--onnx", str(tmp_path / "c.onnx"), "--check-steps", "0"]) == 0
-    assert f"{tmp_path / 'c.step.onnx'}: the per-decision graph" in capsys.readouterr().out
+    assert "at 50 of 50 decisions" in printed
+    assert f"{tmp_path / 'p.step.onnx'}: the per-decision graph" in printed
+    raw = tmp_path / "raw"
+    args = ["clone", str(dataset.path), "--policy", "mlp-fs", "--frames", "3", "--frame-features", "0"]
+    assert main([*args, "--out", str(raw), "--epochs", "1", "--hidden", "32", "--no-progress"]) == 0
+    assert main(["export", str(raw), "--onnx", str(tmp_path / "c.onnx"), "--check-steps", "0"]) == 0
+    assert "per-decision graph" not in capsys.readouterr().out
 
     assert main(["clone", str(tmp_path), "--out", str(tmp_path / "x"), "--no-progress"]) == 1
     assert "not an opfor dataset" in capsys.readouterr().err

@@ -24,8 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 FSM = ROOT / "behaviors" / "killbox_fsm.yaml"
 TINY = {"hidden": 32, "head_hidden": 32, "embed": 32, "transformer_layers": 2, "heads": 2}
 FRAMES = {"mlp": 1, "mlp-fs": 6, "gpt2": 6}
-# Beside the three kinds: mlp-fs with a frame encoder (each frame coded once, the codes kept per agent).
-VARIANTS = {kind: {"kind": kind} for kind in KINDS} | {"mlp-fs-enc": {"kind": "mlp-fs", "frame_features": 8}}
+# Beside the three kinds (mlp-fs with its default frame encoder: each frame coded once, the codes
+# kept per agent): mlp-fs on the raw window (--frame-features 0), the runtime's factored first layer.
+VARIANTS = {kind: {"kind": kind} for kind in KINDS} | {"mlp-fs-raw": {"kind": "mlp-fs", "frame_features": 0}}
 # One xdist worker builds the runs and their exports (the slow part) for every test here.
 pytestmark = pytest.mark.xdist_group("runtime")
 
@@ -86,25 +87,25 @@ def test_ring_windows_equal_stacked_windows():
     "kind,options",
     [(kind, {}) for kind in VARIANTS]
     + [
-        ("mlp-fs", {"factored": False}),
-        ("mlp-fs", {"int8": True}),
+        ("mlp-fs-raw", {"factored": False}),
+        ("mlp-fs-raw", {"int8": True}),
         ("gpt2", {"cached": False}),
-        ("mlp-fs-enc", {"cached": False}),
+        ("mlp-fs", {"cached": False}),
     ],
 )
 def test_onnx_actions_equal_torch_on_10000_recorded_states(exported, dataset, kind, options):
     """Every episode of the dataset is one agent of the runtime, fed its recorded observations step
     by step; at each of 10,000 states onnxruntime picks the action torch picks on the window
     gathered from the recorded rows: gpt2 from its KV cache (the step graph) and from its window,
-    mlp-fs from its factored first layer (the default), from the whole window graph, and in int8
-    after the float graph's second look at the close calls, mlp-fs with a frame encoder from its
-    kept codes and from its window."""
+    mlp-fs (its frame encoder) from its kept codes and from its window, mlp-fs on the raw window
+    from its factored first layer (its runtime's default), from the whole window graph, and in
+    int8 after the float graph's second look at the close calls."""
     run, path = exported[kind]
     source = WindowSource(dataset, run.frames, 0.99)
     refs = dataset.episodes
     runtime = PolicyRuntime(path, max_agents=len(refs), **options)
-    assert runtime.cached == (kind in ("gpt2", "mlp-fs-enc") and not options)
-    assert runtime.factored == (kind == "mlp-fs" and not options)
+    assert runtime.cached == (kind in ("gpt2", "mlp-fs") and not options)
+    assert runtime.factored == (kind == "mlp-fs-raw" and not options)
     ids = np.array([runtime.add() for _ in refs])
     got, want, rows = [], [], []
     for t in range(max(r.length for r in refs)):
@@ -131,7 +132,7 @@ def test_factored_first_layer_is_the_product(exported):
 
     from opfor.runtime.factored import TypeSums, find_first_layer
 
-    _, path = exported["mlp-fs"]
+    _, path = exported["mlp-fs-raw"]
     layer = find_first_layer(onnx.load(str(path)))
     frames, rays, agents = FRAMES["mlp-fs"], 41, 40
     obs_dim = 5 * rays + 2
@@ -162,7 +163,7 @@ def test_factored_first_layer_is_the_product(exported):
 def test_factored_runtime_takes_the_whole_graph_while_a_window_holds_an_odd_row(exported, dataset):
     """A row whose type values are not one-hot (here: halved) sends the frames whose windows hold
     it through the whole graph, with the unfactored runtime's actions, and only those frames."""
-    _, path = exported["mlp-fs"]
+    _, path = exported["mlp-fs-raw"]
     factored = PolicyRuntime(path, max_agents=2)
     whole = PolicyRuntime(path, max_agents=2, factored=False)
     ids = np.array([factored.add(), factored.add()])
@@ -175,7 +176,7 @@ def test_factored_runtime_takes_the_whole_graph_while_a_window_holds_an_odd_row(
     assert factored.full_frames == FRAMES["mlp-fs"]
 
 
-@pytest.mark.parametrize("kind", ["mlp-fs", "gpt2"])
+@pytest.mark.parametrize("kind", ["mlp-fs", "mlp-fs-raw", "gpt2"])
 def test_batched_actions_equal_policy_agent_actions(exported, kind):
     """Eight NPCs in their own arenas, episodes ending at different times, two of them sitting
     out some frames: one batched call a frame gives each the action its own PolicyAgent gives."""
@@ -271,6 +272,8 @@ def test_docs_game_loop_runs_as_written(exported, tmp_path, monkeypatch):
     code = re.search(r"```python\n(.*?)```", text, re.S).group(1)
     name = re.search(r'PolicyRuntime\("([^"]+)"', code).group(1)
     (tmp_path / name).write_bytes(Path(path).read_bytes())
+    step = Path(path).with_suffix(".step.onnx")  # beside it for mlp-fs, under the name its metadata gives
+    (tmp_path / step.name).write_bytes(step.read_bytes())
     monkeypatch.chdir(tmp_path)
     exec(compile(code, "docs/runtime.md", "exec"), {"__name__": "__main__"})
 

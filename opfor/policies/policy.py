@@ -28,6 +28,10 @@ from opfor.typedconfig import field
 KINDS = ("mlp", "mlp-fs", "gpt2")
 DEFAULT_FRAMES = {"mlp": 1, "mlp-fs": 16, "gpt2": 16}
 """Window length when none is given: the MLP sees one observation; see docs/cloning.md for the others."""
+DEFAULT_FRAME_FEATURES = {"mlp": 0, "mlp-fs": 32, "gpt2": 0}
+"""Frame-encoder width when none is given: mlp-fs codes each frame in 32 features (docs/cloning.md)."""
+SAVED_BEFORE = {"frame_features": 0}
+"""What a saved config that lacks a key meant: runs saved before the frame encoder had none."""
 
 
 @dataclass(frozen=True)
@@ -39,10 +43,11 @@ class PolicyConfig:
     hidden: int = field(256, "width of the MLP base's layers (mlp, mlp-fs)", min=1)
     layers: int = field(2, "ReLU layers in the MLP base (mlp, mlp-fs)", min=1)
     frame_features: int = field(
-        0,
-        "mlp-fs: width of a ReLU layer applied to each frame alone before the window's layers "
-        "(a runtime encodes each frame once); 0: the layers see the raw window",
-        min=0,
+        -1,
+        "width of a ReLU layer applied to each frame alone before the window's layers (a runtime "
+        "encodes each frame once); 0: the layers see the raw window; -1: the kind's default "
+        "(mlp-fs 32, mlp 0)",
+        min=-1,
     )
     embed: int = field(128, "transformer embedding size (gpt2)", min=1)
     transformer_layers: int = field(4, "transformer blocks (gpt2)", min=1)
@@ -63,20 +68,24 @@ class PolicyConfig:
             raise OpforError(f"--frames must be at least 1, got {frames}")
         if self.kind == "mlp" and frames != 1:
             raise OpforError(f"policy mlp sees one observation (--frames 1); use mlp-fs for {frames} frames")
-        if self.kind == "gpt2" and self.frame_features:
+        frame_features = (
+            DEFAULT_FRAME_FEATURES[self.kind] if self.frame_features == -1 else self.frame_features
+        )
+        if self.kind == "gpt2" and frame_features:
             raise OpforError("--frame-features is for the MLP kinds; gpt2 embeds each frame already")
         if self.kind == "gpt2" and self.embed % self.heads:
             raise OpforError(f"gpt2 --heads ({self.heads}) must divide --embed ({self.embed})")
-        return dataclasses.replace(self, frames=frames)
+        return dataclasses.replace(self, frames=frames, frame_features=frame_features)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> PolicyConfig:
-        """Rebuild from ``to_dict`` output, refusing unknown keys."""
+        """Rebuild from ``to_dict`` output, refusing unknown keys; a key missing from an older save
+        takes the value it had then (:data:`SAVED_BEFORE`), not today's default."""
         known = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
             raise OpforError(f"unknown policy config keys {unknown}; known: {sorted(known)}")
-        return cls(**data).resolved()
+        return cls(**(SAVED_BEFORE | data)).resolved()
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict."""

@@ -1,4 +1,4 @@
-"""An ``mlp-fs`` window's first layer from what changes in it, with the same result as the product.
+"""A raw-window ``mlp-fs`` window's first layer from what changes in it, the same result as the product.
 
 The first layer of a window graph is ``W1 @ window + b1``: 16 observations of 207 values into
 256 units, most of a decision's arithmetic. Of a kill-box observation's ``5 * rays + 2`` values,

@@ -2,16 +2,18 @@
 
 The exported graph (:mod:`opfor.export`) is the whole decision, so a frame is: write each deciding
 agent's observation into its ring and gather its window into the batch (one compiled loop), run
-the graph once on the batch, read the actions. A ``gpt2`` export also has a step graph
-(``NAME.step.onnx``): there each agent's state is its KV cache instead of its window, and a frame
-feeds the new observation only, one new position per layer. The session runs on one thread by
+the graph once on the batch, read the actions. A ``gpt2`` export, and an ``mlp-fs`` one with its
+frame encoder (mlp-fs's default), also has a step graph (``NAME.step.onnx``): there each agent's
+state is its KV cache, or the codes of its older frames, instead of its window, and a frame feeds
+the new observation only. The session runs on one thread by
 default (:mod:`opfor.threads`): a game's frame has other work for the other cores, and small
 batches gain nothing from more.
 
-``int8=True`` runs the window graph's first matrix product, most of an ``mlp-fs`` decision, in
-8-bit integers, and checks every decision: one whose two likeliest actions are closer than
-``int8_margin`` (in log-probability) is decided again by the float graph, so the actions stay the
-float policy's wherever the int8 error (below 0.1 on the reference ``mlp-fs``) cannot reach.
+``int8=True`` runs the window graph's first matrix product, most of the decision of an ``mlp-fs``
+over the raw window (``--frame-features 0``), in 8-bit integers, and checks every decision: one
+whose two likeliest actions are closer than ``int8_margin`` (in log-probability) is decided again
+by the float graph, so the actions stay the float policy's wherever the int8 error (below 0.1 on
+the reference raw-window ``mlp-fs``) cannot reach.
 """
 
 from __future__ import annotations
@@ -42,8 +44,9 @@ class PolicyRuntime:
     ``cached`` (default: whenever the export has a step graph: ``gpt2``, and ``mlp-fs`` with a frame
     encoder) keeps each agent's KV cache, or the codes of its older frames, instead of its window.
     ``factored`` (default: whenever the window graph allows it, i.e. ``mlp-fs`` over the raw window
-    of kill-box observations) computes the first layer from the window's non-type values and its
-    rays' type changes (:mod:`opfor.runtime.factored`): the same actions, faster for ``mlp-fs``.
+    of kill-box observations, ``--frame-features 0``) computes the first layer from the window's
+    non-type values and its rays' type changes (:mod:`opfor.runtime.factored`): the same actions,
+    faster for that ``mlp-fs``.
     :attr:`factored` says whether it is on, :attr:`full_frames` how many frames needed the whole
     graph (an observation not of the kill-box form in a window). As :class:`opfor.policies.PolicyAgent`
     does, an agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an

@@ -1,20 +1,20 @@
 """Many NPCs per frame: µs per frame of ``opfor.runtime`` for N agents, each kind, on one core.
 
-    python tools/bench/inference.py [--agents 1,16,64,256] [--kinds mlp,mlp-fs,mlp-fs-enc,gpt2]
+    python tools/bench/inference.py [--agents 1,16,64,256] [--kinds mlp,mlp-fs,mlp-fs-raw,gpt2]
                                     [--seconds 0.5]
 
 Exports a default-size policy of each kind, pins this process to one core, and times one frame
 of :class:`opfor.runtime.PolicyRuntime` for N agents with its defaults (ring writes, window
-gathering, one onnxruntime call on one thread; ``mlp-fs`` with its factored first layer, gpt2
-from each agent's KV cache, ``mlp-fs-enc`` (``mlp-fs`` with ``--frame-features 32``) from each
-agent's kept frame codes), each agent playing its own recorded episode of the reference machine
-(a fresh 50k-step recording), and beside them ``mlpfs_full`` (``factored=False``: the whole
-window graph), ``mlpfs_int8`` (``int8=True``; ``_checked``: the share of decisions the float
-graph took again), ``mlpfs_values`` (``values=True``: the value head too, which acting does not
-need), ``gpt2_window`` and ``mlpfsenc_window`` (``cached=False``). How many
-decisions int8 leaves to the float graph depends on how sure the policy is, so ``mlp-fs`` is
-cloned for two epochs on that recording first; the other kinds' costs do not depend on their
-weights, which are fresh. In the same command, for
+gathering, one onnxruntime call on one thread; ``mlp-fs`` (its default 32-feature frame encoder)
+from each agent's kept frame codes, gpt2 from each agent's KV cache, ``mlp-fs-raw`` (``mlp-fs``
+with ``--frame-features 0``: the raw window) with its factored first layer), each agent playing
+its own recorded episode of the reference machine (a fresh 50k-step recording), and beside them
+``mlpfs_window``, ``gpt2_window`` (``cached=False``), ``mlpfsraw_full`` (``factored=False``: the
+whole window graph), ``mlpfsraw_int8`` (``int8=True``; ``_checked``: the share of decisions the
+float graph took again), ``mlpfsraw_values`` (``values=True``: the value head too, which acting
+does not need). How many decisions int8 leaves to the float graph depends on how sure the policy
+is, so ``mlp-fs-raw`` is cloned for two epochs on that recording first; the other kinds' costs do
+not depend on their weights, which are fresh. In the same command, for
 each kind and N, the baseline is what ``opfor eval`` does per agent: ``PolicyAgent.act`` (torch,
 one thread) once for each of the N agents.
 Every frame is timed alone; ``_us`` is the median frame's wall time, ``_min_us`` the fastest,
@@ -22,7 +22,8 @@ Every frame is timed alone; ``_us`` is the median frame's wall time, ``_min_us``
 costs a core of its own, which other jobs on the machine barely move while they stretch the wall
 time of a long frame. Prints one line ``inference KIND_N_agent_us=... KIND_N_agent_cpu_us=...
 KIND_N_us=... KIND_N_min_us=... KIND_N_cpu_us=... KIND_N_speedup=... ...`` (``mlpfs`` for
-``mlp-fs``; speedup = the per-agent baseline's CPU time over the runtime's), then the load.
+``mlp-fs``, ``mlpfsraw`` for ``mlp-fs-raw``; speedup = the per-agent baseline's CPU time over the
+runtime's), then the load.
 """
 
 from __future__ import annotations
@@ -46,19 +47,20 @@ from opfor.runtime import PolicyRuntime
 
 FSM = Path(__file__).resolve().parents[2] / "behaviors" / "killbox_fsm.yaml"
 FRAMES = 200  # consecutive recorded steps each agent plays, then again from the first
-# Beside each kind's default runtime: mlp-fs in checked int8, gpt2 from its window instead of its KV cache.
+# Beside each kind's default runtime: mlp-fs and gpt2 from their windows instead of their kept
+# codes / KV caches; the raw window with its value head, whole, and in checked int8.
 VARIANTS = {
-    "mlp-fs": [
+    "mlp-fs": [("", {}), ("_window", {"cached": False})],
+    "gpt2": [("", {}), ("_window", {"cached": False})],
+    "mlp-fs-raw": [
         ("", {}),
         ("_values", {"values": True}),
         ("_full", {"factored": False}),
         ("_int8", {"int8": True}),
     ],
-    "gpt2": [("", {}), ("_window", {"cached": False})],
-    "mlp-fs-enc": [("", {}), ("_window", {"cached": False})],
 }
 # Benchmark names that are not policy kinds: the PolicyConfig they stand for.
-CONFIGS = {"mlp-fs-enc": {"kind": "mlp-fs", "frame_features": 32}}
+CONFIGS = {"mlp-fs-raw": {"kind": "mlp-fs", "frame_features": 0}}
 
 
 def episode_frames(dataset, agents: int, frames: int) -> np.ndarray:
@@ -88,7 +90,7 @@ def main() -> None:
     """Time every kind at every N; print one line."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--agents", default="1,16,64,256")
-    ap.add_argument("--kinds", default="mlp,mlp-fs,mlp-fs-enc,gpt2")
+    ap.add_argument("--kinds", default="mlp,mlp-fs,mlp-fs-raw,gpt2")
     ap.add_argument("--seconds", type=float, default=0.5, help="timing per figure")
     args = ap.parse_args()
     counts = [int(n) for n in args.agents.split(",")]
@@ -102,7 +104,7 @@ def main() -> None:
         pool = episode_frames(data, max(counts), FRAMES)
         for kind in args.kinds.split(","):
             policy = PolicyConfig(**CONFIGS.get(kind, {"kind": kind}))
-            if kind == "mlp-fs":
+            if kind == "mlp-fs-raw":
                 config = CloneConfig(epochs=2, eval_steps=1000)
                 run = clone(data, Path(tmp) / kind, policy, config, progress=False)
             else:
