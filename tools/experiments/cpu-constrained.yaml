@@ -14,13 +14,15 @@ settings:
     steps: 50000
     eval: {every: 25000, episodes: 10, final_episodes: 5, deterministic: false}
 test: {episodes: 20, seed: 0, modes: [argmax, sampled]}
+# frame_features: 0 is the raw window of the paper's MLP+BC+FS (eq. 9), the one docs/results.md's runs
+# were made with; `opfor clone --policy mlp-fs` codes each frame first by default (docs/cloning.md).
 methods:
   - {name: FSM, kind: behavior}
-  - {name: MLP+BC+FS, kind: bc+ppo, settings: {policy: {kind: mlp-fs}}}
+  - {name: MLP+BC+FS, kind: bc+ppo, settings: {policy: {kind: mlp-fs, frame_features: 0}}}
   - name: MLP+BC+FS constrained
     kind: bc+ppo
     settings:
-      policy: {kind: mlp-fs}
+      policy: {kind: mlp-fs, frame_features: 0}
       # The tutorial's recipe: reload-on-forward a constraint of PPO, BC at half strength.
       refine:
         bc: {strength: 0.5}

@@ -6,7 +6,7 @@ arena: arenas/killbox.yaml
 method: {name: MLP+BC+FS, kind: bc+ppo}
 settings:
   record: {steps: 1000000, workers: 2}
-  policy: {kind: mlp-fs}
+  policy: {kind: mlp-fs, frame_features: 0}   # the paper's raw window (eq. 9); mlp-fs codes each frame by default
   clone: {epochs: 10}
   refine:
     eval: {every: 25000, episodes: 20, deterministic: false}

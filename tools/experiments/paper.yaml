@@ -15,6 +15,8 @@ settings:
     steps: 300000
     eval: {every: 25000, episodes: 20, deterministic: false}
 test: {episodes: 50, seed: 0, modes: [argmax, sampled]}
+# frame_features: 0 is the raw window of the paper's MLP+BC+FS (eq. 9), the one docs/results.md's runs
+# were made with; `opfor clone --policy mlp-fs` codes each frame first by default (docs/cloning.md).
 methods:
   - {name: FSM, kind: behavior}
   - name: MLP
@@ -24,11 +26,11 @@ methods:
       # SB3's stock PPO settings, as docs/results.md's from-scratch row.
       refine: {ppo: {learning_rate: 3.0e-4, n_steps: 2048, batch_size: 64, n_epochs: 10, clip_range: 0.2, target_kl: 0.0}}
   - {name: MLP+BC, kind: bc+ppo, settings: {policy: {kind: mlp}}}
-  - {name: MLP+BC+FS, kind: bc+ppo, settings: {policy: {kind: mlp-fs}}}
+  - {name: MLP+BC+FS, kind: bc+ppo, settings: {policy: {kind: mlp-fs, frame_features: 0}}}
   - name: MLP+BC+FS gated
     kind: bc+ppo
     settings:
-      policy: {kind: mlp-fs}
+      policy: {kind: mlp-fs, frame_features: 0}
       refine:
         eval: {deterministic: true}
         bc: {strength: 0.5}
