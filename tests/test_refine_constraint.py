@@ -294,7 +294,8 @@ def habit(tmp_path_factory):
     ds = load_dataset(
         record_dataset(behavior, root / "ds", arena=ARENA, steps=40_000, seed=0, progress=False)
     )
-    small = PolicyConfig(kind="mlp-fs", frames=4, hidden=64, layers=2, head_hidden=64)
+    # The raw window (frame_features=0), the network this test was sized with.
+    small = PolicyConfig(kind="mlp-fs", frames=4, hidden=64, layers=2, head_hidden=64, frame_features=0)
     run = clone(ds, root / "clone", small, CloneConfig(epochs=6, batch_size=256), progress=False)
     return SimpleNamespace(root=root, behavior=behavior, clone=run.path)
 
