@@ -166,6 +166,29 @@ def test_an_earlier_fit_with_higher_agreement_is_the_run_and_refinement_can_read
     assert plan.dataset.sha256 == record["sha256"]
 
 
+def test_a_copied_fit_0_is_checked_on_one_thread(sparse, tmp_path, monkeypatch):
+    """The checks and rounds of a fit 0 copied in run before any refit sets torch's threads."""
+    import opfor.dagger as dagger
+
+    seen = []
+
+    def check(run, *args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return {"agreement": 1.0, "rules": {}, "returns": {"mean": 0.0, "min": 0.0}}
+
+    monkeypatch.setattr(dagger, "closed_loop", check)
+    out = tmp_path / "run"
+    shutil.copytree(sparse.clone, out / "dagger" / "fit-0")
+    torch.set_num_threads(2)
+    try:
+        dagger.dagger_clone(
+            sparse.dataset, out, sparse.policy, dagger=dagger.DaggerConfig(), resume=True, log=lambda _: None
+        )
+    finally:
+        torch.set_num_threads(1)
+    assert seen == [1]
+
+
 def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
     from opfor.clone import WindowSource, epoch_batches
     from opfor.dagger import add_round, collect_round, recorded_behavior, round_repeats
@@ -396,6 +419,39 @@ def test_the_rule_loss_moves_probability_off_the_actions_that_break_a_rule(spars
     # aliases of tools/memoryless_aliases.py), so part of the mass stays; without the loss the same
     # seeded refit keeps all of it.
     assert mass[20.0] < 0.85 * mass[0.0], mass
+
+
+def test_the_rule_loss_is_the_weighted_log_mass_off_the_breaking_actions(sparse):
+    """batch_loss's rule term against a hand computation on a tiny batch."""
+    import torch.nn.functional as F
+
+    from opfor.clone import Batch, batch_loss
+
+    policy = load_run(sparse.clone).policy
+    torch.manual_seed(0)
+    windows = torch.randn(5, 1, policy.observation_space.shape[-1])
+    actions, returns = torch.tensor([[0], [1], [2], [3], [1]]), torch.randn(5, 1)
+    mask = torch.tensor([[True], [True], [True], [True], [False]])
+    n = policy.action_space.n
+    breaking = np.zeros((9, n), bool)
+    breaking[3, 1] = True  # row 3: one action breaks a rule
+    breaking[4, [0, 2]] = True  # row 4: two do
+    breaking[5] = True  # row 5: every action breaks one, so no choice is asked for
+    breaking[7, 1] = True  # row 7: risky, but its position is masked out
+    rows = np.array([[2], [3], [4], [5], [7]])
+    batch = Batch(windows, actions, returns, mask, rows)
+    with torch.no_grad():
+        plain, ce, vf, _ = batch_loss(policy, batch, 0.5)
+        with_rules, *_ = batch_loss(policy, batch, 0.5, (breaking, 3.0))
+        logits, values = policy.sequence_outputs(windows, value_through_base=False, last=1)
+    p = torch.softmax(logits[:, 0].double(), -1).numpy()
+    kept = [np.log(p[1][~breaking[3]].sum()), np.log(p[2][~breaking[4]].sum())]
+    assert float(ce) == pytest.approx(float(F.cross_entropy(logits[:4, 0], actions[:4, 0])), rel=1e-5)
+    assert float(vf) == pytest.approx(float(F.mse_loss(values[:4, 0], returns[:4, 0])), rel=1e-5)
+    assert float(plain) == pytest.approx(float(ce) + 0.5 * float(vf), rel=1e-5)
+    # Summed over the two risky labelled rows, divided by the batch's 4 labelled steps.
+    assert float(with_rules - plain) == pytest.approx(-3.0 * sum(kept) / 4, rel=1e-4)
+    assert float(with_rules - plain) > 0
 
 
 def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse, tmp_path):
