@@ -15,7 +15,8 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
 3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
 4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
-   (a round's steps ``dagger.weight`` times an epoch, its owed steps, :func:`owed_rows`,
+   (a round's steps ``dagger.weight`` times an epoch, the recording's ``dagger.recording_weight``
+   times, 0 leaving it out; a round's owed steps, :func:`owed_rows`,
    ``dagger.focus`` times; with ``dagger.rule_loss`` > 0, at every round decision where an action
    would break one of the behavior's per-decision retention rules, the loss adds
    ``rule_loss * -log pi(the actions that break none)``, :func:`rule_breaking`).
@@ -101,6 +102,13 @@ class DaggerConfig:
     lr: float = field(0.0, "peak learning rate of the refits (0: the clone's --lr)", min=0.0)
     weight: int = field(
         1, "each step of a round is trained on this many times per refit epoch (the recording's once)", min=1
+    )
+    recording_weight: int = field(
+        1,
+        "each recorded step is trained on this many times per refit epoch; 0: the refits train on the "
+        "rounds alone (from the previous fit's weights), as in Ross et al., whose first round is the "
+        "only expert data",
+        min=0,
     )
     focus: int = field(
         1,
@@ -327,11 +335,11 @@ def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_epi
     return info
 
 
-def round_repeats(dataset: Dataset, weight: int) -> np.ndarray:
-    """Per train episode, the times a refit epoch trains on it: ``weight`` in a round, else 1."""
+def round_repeats(dataset: Dataset, weight: int, recording_weight: int = 1) -> np.ndarray:
+    """Per train episode, its copies in a refit epoch: ``weight`` in a round, else ``recording_weight``."""
     in_round = np.array([bool(e.get("dagger_round")) for e in dataset.meta["shards"]])
     shard_of = np.array([dataset.episodes[k].shard for k in dataset.train_episodes], dtype=np.int64)
-    return np.where(in_round[shard_of], weight, 1)
+    return np.where(in_round[shard_of], weight, recording_weight)
 
 
 def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
@@ -536,7 +544,7 @@ def dagger_clone(
                 resume=(target / "checkpoint.pt").exists(),
                 progress=progress,
                 init=prev.policy if prev is not None else None,
-                repeats=round_repeats(ds, dagger.weight) if fit > 0 else None,
+                repeats=round_repeats(ds, dagger.weight, dagger.recording_weight) if fit > 0 else None,
                 extra_rows=np.repeat(owed_rows(ds, behavior), dagger.focus - 1) if fit > 0 else None,
                 rule_mass=(rule_breaking(ds), dagger.rule_loss) if fit > 0 and dagger.rule_loss else None,
                 threads=threads,

@@ -203,6 +203,9 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
     repeats = round_repeats(ds, 3)
     in_round = ds.train_episodes >= before.num_episodes
     assert in_round.sum() == 2 and (repeats[in_round] == 3).all() and (repeats[~in_round] == 1).all()
+    # --dagger-recording-weight 0: the refit's epoch holds the round's episodes and nothing else.
+    alone = round_repeats(ds, 3, 0)
+    assert (alone[in_round] == 3).all() and (alone[~in_round] == 0).all()
     source = WindowSource(ds, 4, 0.99)
     rows = source.rows(np.repeat(ds.train_episodes, repeats))
     expected = np.bincount(rows, minlength=ds.num_steps)
