@@ -16,8 +16,9 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
 4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
    (a round's steps ``dagger.weight`` times an epoch, the recording's ``dagger.recording_weight``
-   times, 0 leaving it out; a round's owed steps, :func:`owed_rows`,
-   ``dagger.focus`` times; with ``dagger.rule_loss`` > 0, at every round decision where an action
+   times, 0 leaving it out; a round's owed steps, :func:`owed_rows`, ``dagger.focus - 1`` times
+   more, its steps that revisit an observation, :func:`revisit_rows`, ``dagger.loop_weight - 1``
+   times more; with ``dagger.rule_loss`` > 0, at every round decision where an action
    would break one of the behavior's per-decision retention rules, the loss adds
    ``rule_loss * -log pi(the actions that break none)``, :func:`rule_breaking`).
 
@@ -39,6 +40,7 @@ are kept, a round whose shards were not all written is collected again.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import shutil
 import time
@@ -115,6 +117,14 @@ class DaggerConfig:
         "each owed step of a round (labelled with its state's on_enter action after the policy left "
         "the state's activity: the reload after a stray step back; --dagger-labels owed or resync) "
         "is trained on this many times per refit epoch",
+        min=1,
+    )
+    loop_weight: int = field(
+        1,
+        "each step of a round whose observation its episode already showed bit for bit (the policy "
+        "came back to where it was: a loop at a wall, a reload that changed nothing it sees) is trained "
+        "N - 1 more times per refit epoch than the round's other steps; such steps' labels are the "
+        "ones that leave the loop",
         min=1,
     )
     actions: str = field(
@@ -365,6 +375,30 @@ def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
     return np.concatenate(rows) if rows else np.zeros(0, np.int64)
 
 
+def revisit_rows(dataset: Dataset) -> np.ndarray:
+    """Global rows of the rounds' steps whose observation appeared bit for bit earlier in the episode."""
+    rows = []
+    for k, entry in enumerate(dataset.meta["shards"]):
+        if not entry.get("dagger_round"):
+            continue
+        shard = dataset.shards[k]
+        obs = np.ascontiguousarray(shard.obs)
+        keys = obs.view(np.dtype((np.void, obs.dtype.itemsize * obs.shape[1])))[:, 0]
+        episode = np.asarray(shard.episode)
+        for lo, hi in _runs(episode):
+            _, first = np.unique(keys[lo:hi], return_index=True)
+            again = np.ones(hi - lo, bool)
+            again[first] = False
+            rows.append(dataset.offsets[k] + lo + np.flatnonzero(again))
+    return np.concatenate(rows) if rows else np.zeros(0, np.int64)
+
+
+def _runs(values: np.ndarray) -> list[tuple[int, int]]:
+    """``(start, stop)`` of each run of equal consecutive values."""
+    edges = [0, *(np.flatnonzero(values[1:] != values[:-1]) + 1).tolist(), len(values)]
+    return list(itertools.pairwise(edges))
+
+
 def decision_rules(behavior: Behavior) -> list:
     """The behavior's per-decision retention rules whose verdict is known when the decision is taken."""
     from opfor.refinement.online import decision_time_problem
@@ -390,6 +424,14 @@ def rule_breaking(dataset: Dataset) -> np.ndarray:
         lo, hi = dataset.offsets[k], dataset.offsets[k + 1]
         out[lo:hi] = np.load(file, allow_pickle=False)
     return out
+
+
+def refit_extra_rows(dataset: Dataset, behavior: Behavior, dagger: DaggerConfig) -> np.ndarray:
+    """The rows a refit epoch trains on more than once: owed steps ``focus - 1`` times more, and
+    steps that revisit an observation ``loop_weight - 1`` times more."""
+    owed = owed_rows(dataset, behavior) if dagger.focus > 1 else np.zeros(0, np.int64)
+    loops = revisit_rows(dataset) if dagger.loop_weight > 1 else np.zeros(0, np.int64)
+    return np.concatenate([np.repeat(owed, dagger.focus - 1), np.repeat(loops, dagger.loop_weight - 1)])
 
 
 def remove_unlisted_rounds(path: Path) -> None:
@@ -545,7 +587,7 @@ def dagger_clone(
                 progress=progress,
                 init=prev.policy if prev is not None else None,
                 repeats=round_repeats(ds, dagger.weight, dagger.recording_weight) if fit > 0 else None,
-                extra_rows=np.repeat(owed_rows(ds, behavior), dagger.focus - 1) if fit > 0 else None,
+                extra_rows=refit_extra_rows(ds, behavior, dagger) if fit > 0 else None,
                 rule_mass=(rule_breaking(ds), dagger.rule_loss) if fit > 0 and dagger.rule_loss else None,
                 threads=threads,
             )

@@ -292,6 +292,41 @@ def test_focus_weights_exactly_the_owed_steps_of_the_rounds(sparse, tmp_path, ca
     assert "shadow labels owe nothing" in capsys.readouterr().err
 
 
+def test_loop_weight_repeats_exactly_the_round_steps_that_revisit_an_observation(sparse, tmp_path):
+    from opfor.dagger import (
+        DaggerConfig,
+        add_round,
+        collect_round,
+        recorded_behavior,
+        refit_extra_rows,
+        revisit_rows,
+    )
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    behavior = recorded_behavior(before)
+    data = collect_round(load_run(sparse.clone), behavior, ARENA, 4, 5, 0.0, before.num_episodes, "argmax")
+    add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
+    ds = load_dataset(path)
+    assert len(revisit_rows(before)) == 0  # the recording's steps are never weighted
+    # The slow way: per episode, the observations seen so far.
+    expected = []
+    for _, start, stop, *_ in data.episodes:
+        seen = set()
+        for t in range(start, stop):
+            key = data.columns["obs"][t].tobytes()
+            if key in seen:
+                expected.append(before.num_steps + t)
+            seen.add(key)
+    rows = revisit_rows(ds)
+    assert len(expected) > 0  # the clone does come back to where it was
+    np.testing.assert_array_equal(rows, expected)
+    extra = refit_extra_rows(ds, behavior, DaggerConfig(loop_weight=3))
+    np.testing.assert_array_equal(np.bincount(extra, minlength=ds.num_steps)[rows], 2)
+    assert len(extra) == 2 * len(rows)
+    assert len(refit_extra_rows(ds, behavior, DaggerConfig())) == 0
+
+
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
     m = _tool("memoryless_aliases").alias_counts(str(sparse.dataset))
     ds = load_dataset(sparse.dataset)
