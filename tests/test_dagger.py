@@ -327,6 +327,33 @@ def test_loop_weight_repeats_exactly_the_round_steps_that_revisit_an_observation
     assert len(refit_extra_rows(ds, behavior, DaggerConfig())) == 0
 
 
+def test_agreement_losses_count_every_lost_decision_once(sparse):
+    import dataclasses
+
+    from opfor.retention import evaluate_retention
+    from opfor.retention.check import load_source
+
+    tool = _tool("agreement_losses")
+    source = load_source(sparse.clone)
+    observing = tool._Observing(source.agent)
+    result = evaluate_retention(dataclasses.replace(source, agent=observing), FSM, ARENA, 3, 5)
+    obs = np.array(observing.observations)
+    c = tool.loss_counts(result.trace, obs, stuck=5)
+    same = result.trace.actions == result.trace.shadow
+    assert c["agreement"] == pytest.approx(result.agreement.overall)
+    assert c["lost"] == int((~same).sum()) == sum(n for _, n in c["lost_by_state"].values())
+    assert c["lost"] == sum(c["lost_by_pair"].values())
+    assert [e["agreement"] for e in c["episodes"]] == pytest.approx(result.agreement.per_episode)
+    revisits = 0
+    for lo, hi in zip(result.trace.starts[:-1], result.trace.starts[1:], strict=True):
+        seen = set()
+        for t in range(lo, hi):
+            revisits += obs[t].tobytes() in seen
+            seen.add(obs[t].tobytes())
+    assert c["revisits"] == revisits
+    assert c["lost_at_revisits"] <= min(revisits, c["lost"])
+
+
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
     m = _tool("memoryless_aliases").alias_counts(str(sparse.dataset))
     ds = load_dataset(sparse.dataset)
