@@ -250,6 +250,7 @@ def test_a_tasks_own_defaults_sit_between_cols_and_the_methods_and_users(monkeyp
     sparse, dense = (method_settings(METHODS["col"], task=t) for t in ("lunar-sparse", "lunar-dense"))
     assert sparse["q_filter_margin"] == 0.1 and sparse["q_filter_independent"] is True
     assert sparse["q_filter_margin_decay"] == 60_000 and sparse["n_step"] == 10
+    assert sparse["q_filter_warmup"] == 40_000 and dense["q_filter_warmup"] == 20_000
     assert sparse["n_step"] == 10 and "n_step" not in dense  # the sparse critic learns 10-step returns
     assert "q_filter_margin" not in dense  # the dense task keeps Nair et al.'s filter
     assert method_settings(METHODS["col-bc"], task=task.name)["lambda_bc"] == 0.0  # the method wins
