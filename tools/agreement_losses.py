@@ -8,6 +8,7 @@ retention``) and prints:
 - per episode: decisions, agreement, return, and the longest run of decisions the shadow spent in
   one state (a shadow in ``turn_away`` for hundreds of decisions is a policy looping at a wall
   while the machine waits for a turn);
+- the return's mean and lowest episode, and the behavior's retention rates;
 - the pooled agreement, the median and range of the episodes' agreement, and the pooled agreement
   without the episodes whose return is below 0;
 - the lost decisions by the shadow's state and by (the shadow's action, the policy's action);
@@ -109,9 +110,8 @@ def losses(run: str, behavior: str, episodes: int, seed: int, stochastic: bool, 
 
     source = load_source(run, stochastic=stochastic, seed=seed)
     observing = _Observing(source.agent)
-    trace = evaluate_retention(
-        dataclasses.replace(source, agent=observing), behavior, None, episodes, seed
-    ).trace
+    result = evaluate_retention(dataclasses.replace(source, agent=observing), behavior, None, episodes, seed)
+    trace = result.trace
     c = loss_counts(trace, np.array(observing.observations), stuck)
     mode = "sampled" if stochastic else "argmax"
     lines = [
@@ -129,6 +129,11 @@ def losses(run: str, behavior: str, episodes: int, seed: int, stochastic: bool, 
         f"{100 * c['episode_median']:.1f}%, lowest {100 * min(e['agreement'] for e in c['episodes']):.1f}%, "
         f"highest {100 * max(e['agreement'] for e in c['episodes']):.1f}%; without the {c['below_zero']} "
         f"episodes below 0: {'n/a' if without is None else f'{100 * without:.2f}%'}"
+    )
+    returns = [e["return"] for e in c["episodes"]]
+    lines.append(
+        f"return mean {np.mean(returns):.2f} lowest {min(returns):.1f}; "
+        + "  ".join(f"{r.name} {'n/a' if r.rate is None else f'{100 * r.rate:.1f}%'}" for r in result.rules)
     )
     n = max(1, c["lost"])
     lines.append(f"lost decisions {c['lost']} ({100 * c['lost'] / c['decisions']:.2f}% of all)")
