@@ -203,6 +203,9 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
     repeats = round_repeats(ds, 3)
     in_round = ds.train_episodes >= before.num_episodes
     assert in_round.sum() == 2 and (repeats[in_round] == 3).all() and (repeats[~in_round] == 1).all()
+    # --dagger-recording-weight 0: the refit's epoch holds the round's episodes and nothing else.
+    alone = round_repeats(ds, 3, 0)
+    assert (alone[in_round] == 3).all() and (alone[~in_round] == 0).all()
     source = WindowSource(ds, 4, 0.99)
     rows = source.rows(np.repeat(ds.train_episodes, repeats))
     expected = np.bincount(rows, minlength=ds.num_steps)
@@ -287,6 +290,68 @@ def test_focus_weights_exactly_the_owed_steps_of_the_rounds(sparse, tmp_path, ca
     args = ["clone", str(path), "--out", str(tmp_path / "o"), "--dagger", "1", "--dagger-focus", "3"]
     assert main(args) == 1
     assert "shadow labels owe nothing" in capsys.readouterr().err
+
+
+def test_loop_weight_repeats_exactly_the_round_steps_that_revisit_an_observation(sparse, tmp_path):
+    from opfor.dagger import (
+        DaggerConfig,
+        add_round,
+        collect_round,
+        recorded_behavior,
+        refit_extra_rows,
+        revisit_rows,
+    )
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    before = load_dataset(path)
+    behavior = recorded_behavior(before)
+    data = collect_round(load_run(sparse.clone), behavior, ARENA, 4, 5, 0.0, before.num_episodes, "argmax")
+    add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
+    ds = load_dataset(path)
+    assert len(revisit_rows(before)) == 0  # the recording's steps are never weighted
+    # The slow way: per episode, the observations seen so far.
+    expected = []
+    for _, start, stop, *_ in data.episodes:
+        seen = set()
+        for t in range(start, stop):
+            key = data.columns["obs"][t].tobytes()
+            if key in seen:
+                expected.append(before.num_steps + t)
+            seen.add(key)
+    rows = revisit_rows(ds)
+    assert len(expected) > 0  # the clone does come back to where it was
+    np.testing.assert_array_equal(rows, expected)
+    extra = refit_extra_rows(ds, behavior, DaggerConfig(loop_weight=3))
+    np.testing.assert_array_equal(np.bincount(extra, minlength=ds.num_steps)[rows], 2)
+    assert len(extra) == 2 * len(rows)
+    assert len(refit_extra_rows(ds, behavior, DaggerConfig())) == 0
+
+
+def test_agreement_losses_count_every_lost_decision_once(sparse):
+    import dataclasses
+
+    from opfor.retention import evaluate_retention
+    from opfor.retention.check import load_source
+
+    tool = _tool("agreement_losses")
+    source = load_source(sparse.clone)
+    observing = tool._Observing(source.agent)
+    result = evaluate_retention(dataclasses.replace(source, agent=observing), FSM, ARENA, 3, 5)
+    obs = np.array(observing.observations)
+    c = tool.loss_counts(result.trace, obs, stuck=5)
+    same = result.trace.actions == result.trace.shadow
+    assert c["agreement"] == pytest.approx(result.agreement.overall)
+    assert c["lost"] == int((~same).sum()) == sum(n for _, n in c["lost_by_state"].values())
+    assert c["lost"] == sum(c["lost_by_pair"].values())
+    assert [e["agreement"] for e in c["episodes"]] == pytest.approx(result.agreement.per_episode)
+    revisits = 0
+    for lo, hi in zip(result.trace.starts[:-1], result.trace.starts[1:], strict=True):
+        seen = set()
+        for t in range(lo, hi):
+            revisits += obs[t].tobytes() in seen
+            seen.add(obs[t].tobytes())
+    assert c["revisits"] == revisits
+    assert c["lost_at_revisits"] <= min(revisits, c["lost"])
 
 
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
