@@ -40,7 +40,6 @@ are kept, a round whose shards were not all written is collected again.
 from __future__ import annotations
 
 import dataclasses
-import itertools
 import json
 import shutil
 import time
@@ -377,26 +376,17 @@ def owed_rows(dataset: Dataset, behavior: Behavior) -> np.ndarray:
 
 def revisit_rows(dataset: Dataset) -> np.ndarray:
     """Global rows of the rounds' steps whose observation appeared bit for bit earlier in the episode."""
+    in_round = [bool(entry.get("dagger_round")) for entry in dataset.meta["shards"]]
     rows = []
-    for k, entry in enumerate(dataset.meta["shards"]):
-        if not entry.get("dagger_round"):
+    for ref in dataset.episodes:
+        if not in_round[ref.shard]:
             continue
-        shard = dataset.shards[k]
-        obs = np.ascontiguousarray(shard.obs)
+        obs = np.ascontiguousarray(dataset.shards[ref.shard].obs[ref.start : ref.stop])
         keys = obs.view(np.dtype((np.void, obs.dtype.itemsize * obs.shape[1])))[:, 0]
-        episode = np.asarray(shard.episode)
-        for lo, hi in _runs(episode):
-            _, first = np.unique(keys[lo:hi], return_index=True)
-            again = np.ones(hi - lo, bool)
-            again[first] = False
-            rows.append(dataset.offsets[k] + lo + np.flatnonzero(again))
+        again = np.ones(len(keys), bool)
+        again[np.unique(keys, return_index=True)[1]] = False
+        rows.append(dataset.offsets[ref.shard] + ref.start + np.flatnonzero(again))
     return np.concatenate(rows) if rows else np.zeros(0, np.int64)
-
-
-def _runs(values: np.ndarray) -> list[tuple[int, int]]:
-    """``(start, stop)`` of each run of equal consecutive values."""
-    edges = [0, *(np.flatnonzero(values[1:] != values[:-1]) + 1).tolist(), len(values)]
-    return list(itertools.pairwise(edges))
 
 
 def decision_rules(behavior: Behavior) -> list:

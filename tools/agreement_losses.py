@@ -163,6 +163,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--stochastic", action="store_true", help="sample the policy's actions")
     p.add_argument("--stuck", type=int, default=40, help="decisions in one shadow state counted as stuck")
     args = p.parse_args(argv)
+    from opfor.threads import use_torch_threads
+
+    use_torch_threads()  # the rollout asks for one action at a time: more threads only wait
     print(losses(args.run, args.behavior, args.episodes, args.seed, args.stochastic, args.stuck))
     return 0
 

@@ -113,6 +113,9 @@ def main(argv: list[str]) -> int:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sampled", action="store_true", help="sample the policies' actions")
     args = p.parse_args(argv)
+    from opfor.threads import use_torch_threads
+
+    use_torch_threads()  # the rollout asks for one action at a time: more threads only wait
     for spec in args.sources:
         m = measure(spec, args.episodes, args.seed, args.sampled)
         mode = "sampled" if args.sampled else "argmax"
