@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -71,6 +71,18 @@ EVENT_NAMES = {
 
 _AGENT, _WALL, _SOLDIER = 1, 2, 3
 _WALL_RADIUS = 1.0
+
+
+@dataclass(frozen=True)
+class ArenaSnapshot:
+    """A :class:`KillBoxEnv`'s episode state at one decision (:meth:`KillBoxEnv.snapshot`).
+
+    ``fields`` is the state of a decision with no contact cached in the physics; ``replay``, the
+    decisions (:meth:`KillBoxEnv._decide`'s arguments) taken since it, to be redone on restore.
+    """
+
+    fields: dict[str, Any]
+    replay: tuple[tuple[bool, bool, float, float], ...] = ()
 
 
 @dataclass
@@ -256,24 +268,65 @@ class KillBoxEnv(gym.Env):
             _chipmunk.cpShapeSetCollisionType(shape._shape, _SOLDIER)
             _chipmunk.cpShapeSetFriction(shape._shape, 0.0)
         space.add(*self._soldier_shapes)
-        body = pymunk.Body(1.0, float("inf"))
-        body.position = position
-        shape = pymunk.Circle(body, c.agent.radius)
-        shape.collision_type = _AGENT
-        shape.friction = 0.0
-        space.add(body, shape)
         space.on_collision(_AGENT, _WALL, begin=self._on_wall_contact)
         self.space = space
-        self.agent = body
+        self._add_agent(position, (0.0, 0.0))
+
+    def _add_agent(self, position: tuple[float, float], velocity: tuple[float, float]) -> None:
+        """A new agent body in the space (the hot loop's handles included)."""
+        body = pymunk.Body(1.0, float("inf"))
+        body.position, body.velocity = position, velocity
+        shape = pymunk.Circle(body, self.config.agent.radius)
+        shape.collision_type = _AGENT
+        shape.friction = 0.0
+        self.space.add(body, shape)
+        self.agent, self._agent_shape = body, shape
         # The hot loop calls Chipmunk through pymunk's own cffi handles: the same C functions
         # that Space.step and the Body properties call, without their Python bookkeeping
         # (add/remove queues, post-step callbacks, attribute hooks), which cost more than the
         # physics. Nothing is added or removed during a step, so that bookkeeping has nothing to do.
-        self._cp_space = space._space
+        self._cp_space = self.space._space
         self._cp_body = body._body
 
     def _on_wall_contact(self, arbiter: pymunk.Arbiter, space: pymunk.Space, data: Any) -> None:
         self._new_wall_contacts += 1
+
+    # -- branching an episode --------------------------------------------------------------------
+    def snapshot(self) -> ArenaSnapshot:
+        """The episode's state now: :meth:`restore` it (any number of times) to branch the episode.
+
+        ``copy.deepcopy`` of the env fails on pymunk's cffi handles, and a pickled pymunk space
+        does not restore its cached contacts exactly (a restored agent pressed against a wall
+        moved differently in 636 of 673 tries). So a snapshot holds plain fields only: with no
+        contact cached, the agent's position and velocity are the whole physics; with one, the
+        snapshot is the last contact-free decision (at the latest the reset) and the decisions
+        taken since, which :meth:`restore` replays.
+        """
+        if self.space._get_arbiters():  # every contact Chipmunk keeps, touching or in persistence
+            return ArenaSnapshot(self._clean, tuple(self._since_clean))
+        p, v = self.agent.position, self.agent.velocity
+        fields = {name: getattr(self, name) for name in self._BRANCH_FIELDS}
+        fields |= {"alive": self.alive.copy(), "stats": replace(self.stats), "agent": (*p, *v)}
+        self._clean, self._since_clean = fields, []
+        return ArenaSnapshot(fields)
+
+    def restore(self, snap: ArenaSnapshot) -> None:
+        """Go back to a :meth:`snapshot` of this episode: the same actions then give the same steps."""
+        fields = snap.fields
+        for name in self._BRANCH_FIELDS:
+            setattr(self, name, fields[name])
+        self.stats = replace(fields["stats"])
+        for j in np.flatnonzero(self.alive != fields["alive"]):
+            (self.space.add if fields["alive"][j] else self.space.remove)(self._soldier_shapes[j])
+        self.alive = fields["alive"].copy()
+        # A new body: the old one's contacts go with it, and so does the bias velocity its last
+        # contact left (Chipmunk moves a body by it at the next step and exposes no setter).
+        self.space.remove(self.agent, self._agent_shape)
+        x, y, vx, vy = fields["agent"]
+        self._add_agent((x, y), (vx, vy))
+        self._clean, self._since_clean = fields, []
+        for decision in snap.replay:
+            self._decide(*decision)
 
     # -- gymnasium API -------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -312,7 +365,20 @@ class KillBoxEnv(gym.Env):
         self.last_events = 0
         self.last_shot = None
         self._new_wall_contacts = 0
+        self._clean, self._since_clean = None, []
+        self._clean = self.snapshot().fields
         return self._observe(), {}
+
+    # What a decision changes besides the physics, the magazine's arrays and the stats (restore
+    # copies those); everything else is fixed by the config or set at reset.
+    _BRANCH_FIELDS = (
+        "heading",
+        "ammo",
+        "shots_since_reload",
+        "enemies_left",
+        "last_events",
+        "last_shot",
+    )
 
     def _observe(self) -> np.ndarray:
         c = self.config
@@ -396,6 +462,7 @@ class KillBoxEnv(gym.Env):
         """One decision of any action space: fire or reload, then move at ``speed`` m/s along the
         heading, turning ``turn`` radians per physics substep (the continuous kill-box shares it)."""
         c = self.config
+        self._since_clean.append((fire, reload, speed, turn))
         self.last_events = 0
         self.last_shot = None
         reward = self._fire() if fire else self._reload() if reload else 0.0
