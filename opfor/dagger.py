@@ -11,7 +11,10 @@ at hand: the authored behavior can label any state. ``opfor clone DATASET ... --
    probability ``beta ** round`` and the policy's otherwise, the policy playing its most
    probable action in one episode and sampling in the next (:func:`collect_round`): a clone is
    deployed either way, and the states each way reaches differ;
-2. label every visited step with the behavior's action and state;
+2. label every visited step with the behavior's action and state (``dagger.labels``; with
+   ``cost-to-go``, the steps where a policy of one observation cycles get the action whose
+   branch, the arena restored to the step and the policy playing on, disagrees least with the
+   behavior: :class:`CostToGo`);
 3. add those steps to the dataset as new shards of the same format (``shards/dagger-RRR-NNNNN``),
    each marked with its round in ``meta.json`` (``opfor dataset info`` lists the rounds);
 4. refit: continue from the previous fit's weights for ``dagger.epochs`` epochs on the aggregate
@@ -49,7 +52,7 @@ from typing import Any
 
 import numpy as np
 
-from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed
+from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed, void_actions, without_void
 from opfor.behavior import BUILDERS, Behavior
 from opfor.behavior.fsm import StateMachine
 from opfor.data import Dataset, load_dataset
@@ -69,7 +72,8 @@ from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
-LABELS = ("shadow", "owed", "resync")
+LABELS = ("shadow", "owed", "resync", "cost-to-go")
+BRANCH = ("repeats", "all")
 KEEP = ("best", "last", "rules")
 WORK = "dagger"
 STATE = "state.json"
@@ -137,7 +141,23 @@ class DaggerConfig:
         "owed: after a step that leaves a state machine's state (neither its action nor its on_enter "
         "action) the on_enter action is the label until the policy takes it; resync: owed, and a "
         "decision into a new state where the policy kept the old state's action is undone (the machine "
-        "stays, one decision longer, and moves at the next), so its timers count the policy's steps",
+        "stays, one decision longer, and moves at the next), so its timers count the policy's steps; "
+        "cost-to-go (AggreVaTe / LOLS; a one-observation policy and a state machine): at the steps of "
+        "--dagger-branch, each action is tried from the episode's exact state and the policy plays on "
+        "for --dagger-horizon decisions in all, the behavior shadowing; the label is the action whose "
+        "branch disagrees with the behavior least (ties: the behavior's action, then the policy's)",
+    )
+    horizon: int = field(
+        10,
+        "decisions each branch of --dagger-labels cost-to-go plays (the tried action and the policy's "
+        "argmax after it); its cost is the number of them where the behavior would act otherwise",
+        min=1,
+    )
+    branch: str = field(
+        "repeats",
+        "the steps --dagger-labels cost-to-go branches at (the others keep the behavior's label): "
+        "repeats, the steps whose observation its episode shows more than once (every visit, the "
+        "first included: where a policy of one observation cycles), or all",
     )
     rule_loss: float = field(
         0.0,
@@ -183,6 +203,7 @@ class RoundData:
     episodes: list[list[Any]]  # [episode, start, stop, return, terminated], rows local to the round
     agreement: float  # share of steps where the policy's own choice was the behavior's
     returns: list[float]
+    branching: dict[str, Any] | None = None  # cost-to-go labels: steps branched, relabelled, seconds
 
 
 def collect_round(
@@ -195,6 +216,8 @@ def collect_round(
     first_episode: int,
     actions: str = "both",
     labels: str = "shadow",
+    horizon: int = 10,
+    branch: str = "repeats",
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -221,6 +244,10 @@ def collect_round(
     takes the transition (and labels its entry action) at the next decision if it still holds.
     The shadow's timers then count the steps the policy took: the three steps back start where
     the policy starts backing, as in the recording, instead of ending a step early.
+
+    ``labels="cost-to-go"``: after each episode, the steps ``branch`` selects are labelled by
+    :class:`CostToGo` (``horizon`` decisions a branch), the others with the behavior's action;
+    ``RoundData.branching`` counts what it did.
     """
     from opfor.policies import PolicyAgent
     from opfor.refinement.online import DecisionChecker
@@ -241,8 +268,11 @@ def collect_round(
     cols |= {k: [] for k in ("episode", "step", "label", "events", "final_obs", "taken", "breaking")}
     n_actions = int(env.action_space.n)
     rows, returns, agree = [], [], 0
+    branching = {"branched": 0, "relabelled": 0, "seconds": 0.0}
+    cost_to_go = CostToGo(policy_run, behavior, arena, horizon) if labels == "cost-to-go" else None
     for k in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, k))
+        branch_points = []
         agent = agents[modes[k % len(modes)]]
         shadow.reset()
         agent.reset()
@@ -250,7 +280,9 @@ def collect_round(
         start, total, t = len(cols["actions"]), 0.0, 0
         while True:
             percepts = read(obs)
-            before = shadow.memory() if resync else None
+            before = shadow.memory() if resync or cost_to_go else None
+            if cost_to_go:
+                branch_points.append((env.snapshot(), before))
             label_action = shadow.act(percepts)
             own = agent.act(obs, percepts)
             agree += own == label_action
@@ -289,11 +321,116 @@ def collect_round(
             obs = next_obs
             if terminated or truncated:
                 break
+        if cost_to_go:
+            started = time.perf_counter()
+            episode_obs = np.asarray(cols["obs"][start:])
+            for t in branch_steps(episode_obs, branch):
+                costs = cost_to_go.costs(*branch_points[t], episode_obs[t])
+                shadow_action = cols["actions"][start + t]
+                best = cheapest(costs, shadow_action, cols["taken"][start + t])
+                branching["branched"] += 1
+                branching["relabelled"] += best != shadow_action
+                cols["actions"][start + t] = best
+            branching["seconds"] += time.perf_counter() - started
         cols["final_obs"].append(obs)
         rows.append([first_episode + k, start, len(cols["actions"]), total, bool(terminated)])
         returns.append(total)
     steps = len(cols["actions"])
-    return RoundData({k: np.asarray(v) for k, v in cols.items()}, rows, agree / max(1, steps), returns)
+    return RoundData(
+        {k: np.asarray(v) for k, v in cols.items()},
+        rows,
+        agree / max(1, steps),
+        returns,
+        branching if cost_to_go else None,
+    )
+
+
+def branch_steps(obs: np.ndarray, branch: str) -> np.ndarray:
+    """The steps of one episode (``obs``: its observations) that cost-to-go labels branch at."""
+    if branch == "all":
+        return np.arange(len(obs))
+    obs = np.ascontiguousarray(obs)
+    keys = obs.view(np.dtype((np.void, obs.dtype.itemsize * obs.shape[1])))[:, 0]
+    _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
+    return np.flatnonzero(counts[inverse.ravel()] > 1)
+
+
+def cheapest(costs: np.ndarray, shadow: int, own: int) -> int:
+    """The action of least cost; ties go to the behavior's action, then the policy's, then the first."""
+    least = costs.min()
+    for action in (shadow, own):
+        if costs[action] == least:
+            return int(action)
+    return int(np.argmin(costs))
+
+
+class CostToGo:
+    """Cost-to-go labels (AggreVaTe, Ross & Bagnell 2014; LOLS, Chang et al. 2015) for one round.
+
+    At a visited state, every action the policy may take there is tried: the arena is restored to
+    the state (:meth:`~opfor.arena.KillBoxEnv.restore`), the behavior's memory to what it was
+    (``StateMachine.recall``), the action taken, and then the policy's most probable action for
+    ``horizon - 1`` more decisions, the behavior shadowing each branch on its percepts. A branch's
+    cost is the number of its decisions where the behavior would act otherwise. The machine's
+    immediate label asks for memory at an aliased observation (its first step back at a block
+    looks like the approach before it); a policy of one observation that obeys it cycles, and the
+    cycle's disagreements are in that action's cost, not in the turn's.
+
+    The label changes what the policy does at this observation wherever it sees it, so a branch
+    that comes back to the observation it started from takes the tried action there again, not
+    the policy's: an action that changes nothing the policy sees (a wait, a reload with nothing
+    fired) is then tried for the whole horizon, as a refit that learned it would play it.
+
+    The branches run side by side, one arena and one shadow each, the policy asked once per
+    decision for all of them. The policy must read one observation (``mlp``): a window would
+    need the branch's history.
+    """
+
+    def __init__(self, policy_run, behavior: Behavior, arena: ArenaConfig, horizon: int):
+        from opfor.retention.check import shadow_of
+
+        self.policy = policy_run.policy
+        self.horizon = horizon
+        self.envs = [KillBoxEnv(config=arena) for _ in range(int(self.policy.action_space.n))]
+        self.shadows = [shadow_of(behavior) for _ in self.envs]
+        self.read = self.envs[0].percept_reader.read
+        for env in self.envs:
+            env.reset()
+
+    def costs(self, snapshot, memory, obs: np.ndarray) -> np.ndarray:
+        """Per action, the disagreements of its branch from ``snapshot`` (inf: a void action).
+
+        ``snapshot`` is the arena's before the decision (:meth:`~opfor.arena.KillBoxEnv.snapshot`),
+        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there.
+        """
+        import torch
+
+        cost = np.where(void_actions(obs), np.inf, 0.0)
+        live = [a for a in range(len(cost)) if cost[a] == 0]
+        root = obs.tobytes()
+        current = {a: obs for a in live}
+        chosen = {a: a for a in live}
+        for a in live:
+            self.envs[a].restore(snapshot)
+            self.shadows[a].recall(memory)
+        for h in range(self.horizon):
+            if not live:
+                break
+            if h:
+                batch = np.stack([current[a] for a in live])
+                with torch.inference_mode():
+                    logits, _ = self.policy.logits_and_values(torch.from_numpy(batch)[:, None])
+                probs = without_void(torch.softmax(logits, -1).numpy(), void_actions(batch))
+                chosen = {
+                    a: a if current[a].tobytes() == root else own
+                    for a, own in zip(live, probs.argmax(-1).tolist(), strict=True)
+                }
+            for a in list(live):
+                cost[a] += chosen[a] != self.shadows[a].act(self.read(current[a]))
+                current[a], _, terminated, truncated, _ = self.envs[a].step(chosen[a])
+                if terminated or truncated:
+                    live.remove(a)
+        return cost
 
 
 def breaking_actions(checker, n_actions: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
@@ -483,6 +620,9 @@ def round_line(fit: int, check: dict[str, Any], data: RoundData | None = None) -
         line += f"  | sampled: {round_line(fit, check['sampled']).split(': ', 1)[1]}"
     if data is not None:
         line += f"  | round {fit + 1}: {len(data.columns['actions']):,} steps labelled"
+        if data.branching:
+            b = data.branching
+            line += f" ({b['branched']:,} branched, {b['relabelled']:,} relabelled, {b['seconds']:.0f} s)"
     return line
 
 
@@ -518,6 +658,7 @@ def dagger_clone(
         ("actions", dagger.actions, ACTION_MODES),
         ("keep", dagger.keep, KEEP),
         ("labels", dagger.labels, LABELS),
+        ("branch", dagger.branch, BRANCH),
     )
     for flag, value, allowed in checked:
         if value not in allowed:
@@ -547,6 +688,12 @@ def dagger_clone(
         )
     arena = arena or ds.arena
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
+    if dagger.labels == "cost-to-go" and policy_cfg.frames != 1:
+        raise OpforError(
+            f"--dagger-labels cost-to-go branches a policy of one observation; {policy_cfg.kind} "
+            f"reads a window of {policy_cfg.frames}",
+            hint="use --policy mlp, or --dagger-labels shadow",
+        )
     work = out / WORK
     work.mkdir(parents=True, exist_ok=True)
     state = _state(out)
@@ -602,6 +749,8 @@ def dagger_clone(
                 ds.num_episodes,
                 dagger.actions,
                 dagger.labels,
+                dagger.horizon,
+                dagger.branch,
             )
             info = add_round(
                 path,
@@ -616,6 +765,11 @@ def dagger_clone(
                     "actions": dagger.actions,
                     "labels": dagger.labels,
                     "agreement_in_round": data.agreement,
+                    **(
+                        {"branching": {**data.branching, "horizon": dagger.horizon, "branch": dagger.branch}}
+                        if data.branching
+                        else {}
+                    ),
                     "returns": return_stats(data.returns),
                     "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
                 },

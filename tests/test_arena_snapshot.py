@@ -58,3 +58,17 @@ def test_a_snapshot_restores_any_number_of_times_after_other_branches():
     assert outcomes[0][1] > 0  # the forward branch hit a wall
     env.restore(snap)
     assert env.stats.steps == 0 and np.array_equal(env._observe(), obs0)
+
+
+def test_a_snapshot_restores_into_another_env_of_the_arena():
+    played, other = KillBoxEnv(), KillBoxEnv()
+    played.reset(seed=episode_seed(5, 0))
+    other.reset(seed=episode_seed(5, 1))  # another episode's soldiers
+    for _ in range(30):
+        played.step(FORWARD)
+    snap = played.snapshot()
+    other.restore(snap)
+    for action in [FORWARD] * 80 + [4, 5, 5, 6] * 10:
+        a, b = played.step(action), other.step(action)
+        assert np.array_equal(a[0], b[0]) and a[1:4] == b[1:4]
+    assert played.stats == other.stats and played.stats.wall_hits + played.stats.kills > 0

@@ -556,3 +556,102 @@ def test_keep_rules_ships_the_fit_whose_sampled_play_keeps_the_rules_best(sparse
     kept = (tmp_path / "run" / "dagger" / "fit-0" / "policy.safetensors").read_bytes()
     assert (tmp_path / "run" / "policy.safetensors").read_bytes() == kept
     assert lines[-1] == "dagger: kept fit 0, the highest lowest sampled retention rate (90.0%)"
+
+
+class _Cycler:
+    """A scripted policy of one observation: step back while blocked, else forward.
+
+    At a wall it cycles (forward into the block, back out of it) for ever, as the argmax ``mlp``
+    clone does at the 3 m line.
+    """
+
+    def __init__(self, arena):
+        from gymnasium import spaces
+
+        from opfor.arena import VOCABULARY, PerceptReader
+
+        self.action_space = spaces.Discrete(len(VOCABULARY.actions))
+        self.read = PerceptReader(arena).read
+        self.blocked = list(VOCABULARY.percepts).index("blocked_ahead")
+
+    def act(self, obs: np.ndarray) -> int:
+        from opfor.arena.killbox import BACKWARD, FORWARD
+
+        return BACKWARD if self.read(obs)[self.blocked] else FORWARD
+
+    def logits_and_values(self, windows: torch.Tensor):
+        logits = torch.full((len(windows), self.action_space.n), -10.0)
+        for i, obs in enumerate(windows[:, -1].numpy()):
+            logits[i, self.act(obs)] = 10.0
+        return logits, torch.zeros(len(windows))
+
+
+def test_the_cost_to_go_label_turns_where_the_machines_back_off_starts_a_cycle():
+    from dataclasses import replace
+
+    from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv
+    from opfor.arena.killbox import BACKWARD, TURN_LEFT, TURN_RIGHT
+    from opfor.behavior import load_behavior
+    from opfor.dagger import CostToGo, cheapest
+
+    base = ArenaConfig()
+    # 90 degrees a decision: one turn faces along the wall, so a turn leaves the cycle at once.
+    arena = replace(base, agent=replace(base.agent, turn_rate=900.0))
+    cycler = _Cycler(arena)
+    shadow = load_behavior(FSM, VOCABULARY)
+    labeller = CostToGo(SimpleNamespace(policy=cycler), shadow, arena, horizon=12)
+    env = KillBoxEnv(config=arena)
+    obs, _ = env.reset(
+        options={"soldiers": [(50.0, 10.0, "enemy")], "agent_position": (50.0, 95.0), "agent_heading": 90.0}
+    )
+    seen, steps = set(), []
+    for _ in range(30):
+        snap, memory = env.snapshot(), shadow.memory()
+        machine = shadow.act(cycler.read(obs))
+        own = cycler.act(obs)
+        steps.append((obs.tobytes() in seen, machine, own, labeller.costs(snap, memory, obs)))
+        seen.add(obs.tobytes())
+        obs, *_ = env.step(own)
+    assert sum(again for again, *_ in steps) > 15  # the scripted policy cycles
+    # Where the machine starts its back-off (the cycle's first blocked step), its label is the
+    # step back; stepping back there costs the cycle, a turn only the back-off it skips.
+    first_back = next(i for i, (_, machine, own, _) in enumerate(steps) if machine == BACKWARD == own)
+    _, machine, own, costs = steps[first_back]
+    assert cheapest(costs, machine, own) in (TURN_LEFT, TURN_RIGHT)
+    assert costs[BACKWARD] >= min(costs[TURN_LEFT], costs[TURN_RIGHT]) + 3, costs
+    # In the cycle, with the machine turning away, the turn is the label and the cheapest action.
+    again, machine, own, costs = steps[-1]
+    assert again and machine == TURN_RIGHT != own and cheapest(costs, machine, own) == TURN_RIGHT
+
+
+def test_cost_to_go_labels_of_horizon_1_are_the_behaviors_and_only_repeats_are_branched(sparse):
+    from opfor.dagger import branch_steps, collect_round, recorded_behavior
+
+    behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
+    plain = collect_round(run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax")
+    one = collect_round(run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", horizon=1)
+    # One decision a branch: the cost is the immediate disagreement, the machine's action costs 0.
+    np.testing.assert_array_equal(one.columns["obs"], plain.columns["obs"])
+    np.testing.assert_array_equal(one.columns["actions"], plain.columns["actions"])
+    deep = collect_round(
+        run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", horizon=8
+    )
+    branched = np.concatenate(
+        [
+            start + branch_steps(deep.columns["obs"][start:stop], "repeats")
+            for _, start, stop, *_ in deep.episodes
+        ]
+    )
+    assert one.branching["branched"] == deep.branching["branched"] == len(branched) > 0
+    others = np.setdiff1d(np.arange(len(plain.columns["actions"])), branched)
+    np.testing.assert_array_equal(deep.columns["actions"][others], plain.columns["actions"][others])
+    relabelled = np.flatnonzero(deep.columns["actions"] != plain.columns["actions"])
+    assert len(relabelled) == deep.branching["relabelled"] and np.isin(relabelled, branched).all()
+
+
+def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
+    args = ["clone", str(sparse.dataset), "--out", str(tmp_path / "o"), "--dagger", "1"]
+    assert main([*args, "--policy", "mlp-fs", "--dagger-labels", "cost-to-go"]) == 1
+    assert "--dagger-labels cost-to-go branches a policy of one observation" in capsys.readouterr().err
+    assert main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-branch", "some"]) == 1
+    assert "--dagger-branch must be one of repeats, all, got 'some'" in capsys.readouterr().err

@@ -307,12 +307,23 @@ class KillBoxEnv(gym.Env):
         p, v = self.agent.position, self.agent.velocity
         fields = {name: getattr(self, name) for name in self._BRANCH_FIELDS}
         fields |= {"alive": self.alive.copy(), "stats": replace(self.stats), "agent": (*p, *v)}
+        fields["layout"] = self._layout
         self._clean, self._since_clean = fields, []
         return ArenaSnapshot(fields)
 
     def restore(self, snap: ArenaSnapshot) -> None:
-        """Go back to a :meth:`snapshot` of this episode: the same actions then give the same steps."""
+        """Go back to a :meth:`snapshot`: the same actions then give the same steps.
+
+        The snapshot may come from another env of the same arena config (branches side by side):
+        the soldiers of its episode are placed here first.
+        """
         fields = snap.fields
+        if fields["layout"] is not self._layout:
+            self._layout = fields["layout"]
+            self.soldier_x, self.soldier_y, self.soldier_side = self._layout
+            self._n_enemies = int(np.sum(self.soldier_side == 0))
+            self.alive = np.ones(len(self.soldier_x), dtype=np.bool_)
+            self._build_space(fields["agent"][:2])
         for name in self._BRANCH_FIELDS:
             setattr(self, name, fields[name])
         self.stats = replace(fields["stats"])
@@ -356,6 +367,8 @@ class KillBoxEnv(gym.Env):
             self.heading = math.radians(float(options["agent_heading"]))
         self._n_enemies = int(np.sum(self.soldier_side == 0))
         self.alive = np.ones(len(self.soldier_x), dtype=np.bool_)
+        # The episode's soldiers, one object: restore knows a snapshot of another episode by it.
+        self._layout = (self.soldier_x, self.soldier_y, self.soldier_side)
         centre = self.config.size / 2
         self._build_space(tuple(options.get("agent_position", (centre, centre))))
         self.ammo = self.config.weapon.magazine
