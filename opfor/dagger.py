@@ -153,6 +153,13 @@ class DaggerConfig:
         "argmax after it); its cost is the number of them where the behavior would act otherwise",
         min=1,
     )
+    rule_cost: float = field(
+        0.0,
+        "cost-to-go labels: what a tried action costs more when taking it breaks one of the "
+        "behavior's per-decision retention rules at the step (fire with no enemy ahead, forward "
+        "without the reload); above --dagger-horizon, a label breaks a rule only where every action does",
+        min=0.0,
+    )
     branch: str = field(
         "repeats",
         "the steps --dagger-labels cost-to-go branches at (the others keep the behavior's label): "
@@ -218,6 +225,7 @@ def collect_round(
     labels: str = "shadow",
     horizon: int = 10,
     branch: str = "repeats",
+    rule_cost: float = 0.0,
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -246,7 +254,8 @@ def collect_round(
     the policy starts backing, as in the recording, instead of ending a step early.
 
     ``labels="cost-to-go"``: after each episode, the steps ``branch`` selects are labelled by
-    :class:`CostToGo` (``horizon`` decisions a branch), the others with the behavior's action;
+    :class:`CostToGo` (``horizon`` decisions a branch, ``rule_cost`` more for a tried action that
+    breaks a per-decision rule there), the others with the behavior's action;
     ``RoundData.branching`` counts what it did.
     """
     from opfor.policies import PolicyAgent
@@ -326,6 +335,7 @@ def collect_round(
             episode_obs = np.asarray(cols["obs"][start:])
             for t in branch_steps(episode_obs, branch):
                 costs = cost_to_go.costs(*branch_points[t], episode_obs[t])
+                costs += rule_cost * cols["breaking"][start + t]
                 shadow_action = cols["actions"][start + t]
                 best = cheapest(costs, shadow_action, cols["taken"][start + t])
                 branching["branched"] += 1
@@ -751,6 +761,7 @@ def dagger_clone(
                 dagger.labels,
                 dagger.horizon,
                 dagger.branch,
+                dagger.rule_cost,
             )
             info = add_round(
                 path,
@@ -766,7 +777,14 @@ def dagger_clone(
                     "labels": dagger.labels,
                     "agreement_in_round": data.agreement,
                     **(
-                        {"branching": {**data.branching, "horizon": dagger.horizon, "branch": dagger.branch}}
+                        {
+                            "branching": {
+                                **data.branching,
+                                "horizon": dagger.horizon,
+                                "branch": dagger.branch,
+                                "rule_cost": dagger.rule_cost,
+                            }
+                        }
                         if data.branching
                         else {}
                     ),

@@ -655,3 +655,33 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
     assert "--dagger-labels cost-to-go branches a policy of one observation" in capsys.readouterr().err
     assert main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-branch", "some"]) == 1
     assert "--dagger-branch must be one of repeats, all, got 'some'" in capsys.readouterr().err
+
+
+def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
+    from opfor.arena.killbox import FIRE
+    from opfor.dagger import CostToGo, branch_steps, collect_round, recorded_behavior
+
+    # Branches where firing is cheapest by one disagreement: fire-only-at-enemies breaks wherever
+    # no enemy is ahead, and a rule cost above that one decides.
+    def fire_is_cheapest(self, snapshot, memory, obs):
+        costs = np.ones(int(self.policy.action_space.n))
+        costs[FIRE] = 0.0
+        return costs
+
+    monkeypatch.setattr(CostToGo, "costs", fire_is_cheapest)
+    behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
+    free, ruled = (
+        collect_round(
+            run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", rule_cost=cost
+        )
+        for cost in (0.0, 1.5)
+    )
+    cols = ruled.columns
+    branched = np.concatenate(
+        [start + branch_steps(cols["obs"][start:stop], "repeats") for _, start, stop, *_ in ruled.episodes]
+    )
+    np.testing.assert_array_equal(free.columns["actions"][branched], FIRE)
+    breaks = cols["breaking"][branched]
+    assert breaks[:, FIRE].sum() > 50
+    assert (cols["actions"][branched] == np.where(breaks[:, FIRE], cols["actions"][branched], FIRE)).all()
+    assert not breaks[np.arange(len(branched)), cols["actions"][branched]].any()
