@@ -14,7 +14,8 @@ observation unchanged: there a one-observation policy saw the same input at the 
 the forward step. ``kills``, ``paid_reloads``, ``misses``, ``friendly_kills`` and ``wall_hits`` count what the
 return is made of. ``rule_rate_lo`` and ``rule_rate_hi`` bound the rule's rate with a 95% bootstrap
 over the episodes (a policy's breaks come in bursts, one episode dithering at an obstacle, so the
-episodes, not the forward starts, are the independent draws). One line per source,
+episodes, not the forward starts, are the independent draws); ``return_lo`` and ``return_hi``
+bound the mean return, from the same draws. One line per source,
 ``name metric=value ...``.
 """
 
@@ -101,6 +102,8 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
     draws = np.random.default_rng(0).integers(len(per_episode), size=(2000, len(per_episode)))
     rates = kept[draws].sum(1) / np.maximum(1, started[draws].sum(1))
     mean["rule_rate_lo"], mean["rule_rate_hi"] = (float(q) for q in np.quantile(rates, [0.025, 0.975]))
+    returns = np.array([e["return"] for e in per_episode])[draws].mean(1)
+    mean["return_lo"], mean["return_hi"] = (float(q) for q in np.quantile(returns, [0.025, 0.975]))
     mean["return_if_kept_at_most"] = mean["return"] - mean["forced_cost"]
     return mean
 

@@ -77,6 +77,7 @@ OPTIONS: tuple[tuple[str, str], ...] = (
     ("--lagrange-kd", "constraint.kd"),
     ("--hold-lambda-in-warmup", "constraint.hold_in_warmup"),
     ("--standardize-reward", "constraint.standardize_reward"),
+    ("--shape-pending-shot", "shaping.pending_shot"),
     ("--from-scratch", "from_scratch"),
     ("--policy", "policy.kind"),
     ("--frames", "policy.frames"),

@@ -218,6 +218,20 @@ class ConstraintConfig:
 
 
 @dataclass(frozen=True)
+class ShapingConfig:
+    """Potential-based shaping of the training rewards (Ng, Harada & Russell 1999; docs/refinement.md)."""
+
+    pending_shot: float = field(
+        0.0,
+        "potential of a shot fired since the last reload (0: no shaping): each training reward gains "
+        "gamma * Phi(s') - Phi(s), which leaves the optimal policies unchanged and prices reloading "
+        "at once after a shot at this much, where keeping the shot for the next forward start's "
+        "reload pays it",
+        min=0.0,
+    )
+
+
+@dataclass(frozen=True)
 class RefineConfig:
     """Everything ``opfor refine`` does besides which run it starts from and where it writes."""
 
@@ -246,6 +260,7 @@ class RefineConfig:
     constraint: ConstraintConfig = field(
         ConstraintConfig(), "the retention constraint's multipliers and costs"
     )
+    shaping: ShapingConfig = field(ShapingConfig(), "potential-based shaping of the training rewards")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain JSON-ready dict (the inverse of :func:`config_from_dict`)."""

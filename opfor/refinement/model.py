@@ -75,8 +75,9 @@ def build_model(plan: Plan, start: int, tb_dir: Path) -> RefinePPO:
 
 
 def _wrapper(plan: Plan) -> Callable | None:
-    """The arena's wrappers: the rules' costs inside, the shield outside (costs see what is taken)."""
-    costs = _costs_wrapper(plan)
+    """The arena's wrappers: the shaping innermost, the rules' costs around it, the shield outside
+    (costs see what is taken)."""
+    costs = _costs_wrapper(plan, _shaping_wrapper(plan))
     if not plan.shield:
         return costs
     from opfor.refinement.shield import ShieldWrapper
@@ -88,11 +89,22 @@ def _wrapper(plan: Plan) -> Callable | None:
     return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena, charged)
 
 
-def _costs_wrapper(plan: Plan) -> Callable | None:
-    """The wrapper that reports the rules' costs (and takes the penalty off the reward), if any."""
+def _shaping_wrapper(plan: Plan) -> Callable | None:
+    """The potential-based shaping of the rewards PPO learns from, if asked for."""
+    weight, gamma = plan.config.shaping.pending_shot, plan.config.ppo.gamma
+    if weight <= 0:
+        return None
+    from opfor.refinement.shaping import PendingShotShaping
+
+    return lambda env: PendingShotShaping(env, weight, gamma)
+
+
+def _costs_wrapper(plan: Plan, inner: Callable | None) -> Callable | None:
+    """The wrapper that reports the rules' costs (and takes the penalty off the reward), if any,
+    around ``inner``'s."""
     cfg = plan.config
     if cfg.retain.penalty <= 0 and not plan.constrained:
-        return None
+        return inner
     from opfor.refinement.costs import RuleCosts, penalised_rules
 
     rules = plan.constrained
@@ -108,7 +120,9 @@ def _costs_wrapper(plan: Plan) -> Callable | None:
     behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
     # The expected cost needs, at every decision, which actions would break which rule.
     price = cfg.constraint.expected_cost > 0 and bool(plan.constrained)
-    return lambda env: RuleCosts(env, rules, behavior, penalty, arena, price)
+    if inner is None:
+        return lambda env: RuleCosts(env, rules, behavior, penalty, arena, price)
+    return lambda env: RuleCosts(inner(env), rules, behavior, penalty, arena, price)
 
 
 def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:
