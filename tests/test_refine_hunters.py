@@ -1,4 +1,4 @@
-"""tools/rule_keeping_hunters.py: scripted policies that keep the machine's rules, and the tool's input checks."""
+"""tools/rule_keeping_hunters.py: scripted policies that keep the machine's rules; the tool's input checks."""
 
 from __future__ import annotations
 
