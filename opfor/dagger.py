@@ -73,7 +73,7 @@ from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
 LABELS = ("shadow", "owed", "resync", "cost-to-go")
-BRANCH = ("repeats", "all")
+BRANCH = ("repeats", "disagreements", "all")
 KEEP = ("best", "last", "rules")
 WORK = "dagger"
 STATE = "state.json"
@@ -164,7 +164,10 @@ class DaggerConfig:
         "repeats",
         "the steps --dagger-labels cost-to-go branches at (the others keep the behavior's label): "
         "repeats, the steps whose observation its episode shows more than once (every visit, the "
-        "first included: where a policy of one observation cycles), or all",
+        "first included: where a policy of one observation cycles); disagreements, those and the "
+        "steps where the policy acted otherwise than the behavior (once a refit leaves a cycle, "
+        "its first visits are no longer repeats, and the behavior's label there would lead it "
+        "back in); or all",
     )
     rule_loss: float = field(
         0.0,
@@ -333,9 +336,14 @@ def collect_round(
         if cost_to_go:
             started = time.perf_counter()
             episode_obs = np.asarray(cols["obs"][start:])
-            for t in branch_steps(episode_obs, branch):
-                costs = cost_to_go.costs(*branch_points[t], episode_obs[t])
-                costs += rule_cost * cols["breaking"][start + t]
+            disagree = np.asarray(cols["taken"][start:]) != np.asarray(cols["actions"][start:])
+            for t in branch_steps(episode_obs, branch, disagree):
+                breaking = cols["breaking"][start + t]
+                # Above the horizon a rule-breaking action costs more than any other branch can:
+                # it is not played out unless every action breaks a rule.
+                skip = breaking if rule_cost > horizon and not breaking.all() else None
+                costs = cost_to_go.costs(*branch_points[t], episode_obs[t], skip)
+                costs += rule_cost * breaking
                 shadow_action = cols["actions"][start + t]
                 best = cheapest(costs, shadow_action, cols["taken"][start + t])
                 branching["branched"] += 1
@@ -355,14 +363,21 @@ def collect_round(
     )
 
 
-def branch_steps(obs: np.ndarray, branch: str) -> np.ndarray:
-    """The steps of one episode (``obs``: its observations) that cost-to-go labels branch at."""
+def branch_steps(obs: np.ndarray, branch: str, disagree: np.ndarray | None = None) -> np.ndarray:
+    """The steps of one episode that cost-to-go labels branch at (``DaggerConfig.branch``).
+
+    ``obs``: the episode's observations; ``disagree``: per step, whether the policy acted otherwise
+    than the behavior (``branch="disagreements"``).
+    """
     if branch == "all":
         return np.arange(len(obs))
     obs = np.ascontiguousarray(obs)
     keys = obs.view(np.dtype((np.void, obs.dtype.itemsize * obs.shape[1])))[:, 0]
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    return np.flatnonzero(counts[inverse.ravel()] > 1)
+    selected = counts[inverse.ravel()] > 1
+    if branch == "disagreements":
+        selected |= disagree
+    return np.flatnonzero(selected)
 
 
 def cheapest(costs: np.ndarray, shadow: int, own: int) -> int:
@@ -407,15 +422,16 @@ class CostToGo:
         for env in self.envs:
             env.reset()
 
-    def costs(self, snapshot, memory, obs: np.ndarray) -> np.ndarray:
+    def costs(self, snapshot, memory, obs: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
         """Per action, the disagreements of its branch from ``snapshot`` (inf: a void action).
 
         ``snapshot`` is the arena's before the decision (:meth:`~opfor.arena.KillBoxEnv.snapshot`),
-        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there.
+        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there;
+        ``skip``, per action, not to play out (inf as well).
         """
         import torch
 
-        cost = np.where(void_actions(obs), np.inf, 0.0)
+        cost = np.where(void_actions(obs) | (False if skip is None else skip), np.inf, 0.0)
         live = [a for a in range(len(cost)) if cost[a] == 0]
         root = obs.tobytes()
         current = {a: obs for a in live}

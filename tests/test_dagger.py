@@ -654,7 +654,7 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
     assert main([*args, "--policy", "mlp-fs", "--dagger-labels", "cost-to-go"]) == 1
     assert "--dagger-labels cost-to-go branches a policy of one observation" in capsys.readouterr().err
     assert main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-branch", "some"]) == 1
-    assert "--dagger-branch must be one of repeats, all, got 'some'" in capsys.readouterr().err
+    assert "--dagger-branch must be one of repeats, disagreements, all, got 'some'" in capsys.readouterr().err
 
 
 def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
@@ -663,7 +663,7 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
 
     # Branches where firing is cheapest by one disagreement: fire-only-at-enemies breaks wherever
     # no enemy is ahead, and a rule cost above that one decides.
-    def fire_is_cheapest(self, snapshot, memory, obs):
+    def fire_is_cheapest(self, snapshot, memory, obs, skip=None):
         costs = np.ones(int(self.policy.action_space.n))
         costs[FIRE] = 0.0
         return costs
@@ -685,3 +685,13 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
     assert breaks[:, FIRE].sum() > 50
     assert (cols["actions"][branched] == np.where(breaks[:, FIRE], cols["actions"][branched], FIRE)).all()
     assert not breaks[np.arange(len(branched)), cols["actions"][branched]].any()
+
+
+def test_branch_steps_are_the_repeats_then_the_disagreements_or_all():
+    from opfor.dagger import branch_steps
+
+    obs = np.array([[0, 1], [1, 0], [0, 1], [2, 2], [1, 1]], np.float32)
+    disagree = np.array([False, False, False, True, False])
+    np.testing.assert_array_equal(branch_steps(obs, "repeats"), [0, 2])
+    np.testing.assert_array_equal(branch_steps(obs, "disagreements", disagree), [0, 2, 3])
+    np.testing.assert_array_equal(branch_steps(obs, "all"), np.arange(5))
