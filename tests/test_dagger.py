@@ -352,6 +352,17 @@ def test_agreement_losses_count_every_lost_decision_once(sparse):
             seen.add(obs[t].tobytes())
     assert c["revisits"] == revisits
     assert c["lost_at_revisits"] <= min(revisits, c["lost"])
+    actions, names = result.trace.actions, result.trace.action_names
+    forward, reload = names.index("forward"), names.index("reload")
+    starts = kept = unchanged = 0
+    for lo, hi in zip(result.trace.starts[:-1], result.trace.starts[1:], strict=True):
+        for t in range(lo + 1, hi):
+            if actions[t] == forward != actions[t - 1]:
+                starts += 1
+                unchanged += obs[t][-1] == 0
+                kept += actions[t - 1] == reload
+    assert (c["starts"], c["starts_unchanged"]) == (starts, unchanged) and starts > 0
+    assert c["kept_unchanged"] + c["kept_changed"] == kept
 
 
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):

@@ -14,7 +14,12 @@ retention``) and prints:
 - the lost decisions by the shadow's state and by (the shadow's action, the policy's action);
 - the lost decisions at which the policy's observation is one it already acted on earlier in the
   episode, bit for bit (it came back to where it was: a loop), and those made while the shadow had
-  been in its state longer than ``--stuck`` decisions.
+  been in its state longer than ``--stuck`` decisions;
+- the policy's own forward starts (``forward`` after anything else), the share ``s`` made from an
+  observation a reload leaves unchanged (no shot fired since the last reload: the magazine is
+  full, so a reload changes nothing it sees), and how many of each kind keep ``reload-on-forward``
+  (the step before was a reload). A deterministic one-observation policy keeps none of the
+  first kind unless it reloads where it reloaded (docs/results.md, DAgger ``mlp``).
 """
 
 from __future__ import annotations
@@ -58,6 +63,12 @@ def loss_counts(trace: Trace, observations: np.ndarray, stuck: int) -> dict[str,
     kept = np.repeat(returns >= 0, trace.lengths)
     names = trace.action_names
     pairs = Counter(zip(trace.shadow[lost].tolist(), trace.actions[lost].tolist(), strict=True))
+    forward, reload = trace.action_names.index("forward"), trace.action_names.index("reload")
+    prev = np.concatenate([[-1], trace.actions[:-1]])
+    prev[trace.starts[:-1]] = -1
+    starts = (trace.actions == forward) & (prev != forward) & (prev != -1)
+    unchanged = observations[:, -1] < 0.5  # no shot since the last reload (KillBoxEnv's last value)
+    kept = starts & (prev == reload)
     return {
         "episodes": [
             {
@@ -85,6 +96,10 @@ def loss_counts(trace: Trace, observations: np.ndarray, stuck: int) -> dict[str,
         "lost_at_revisits": int((lost & revisit).sum()),
         "revisits": int(revisit.sum()),
         "lost_when_stuck": int((lost & (in_state > stuck)).sum()),
+        "starts": int(starts.sum()),
+        "starts_unchanged": int((starts & unchanged).sum()),
+        "kept_unchanged": int((kept & unchanged).sum()),
+        "kept_changed": int((kept & ~unchanged).sum()),
     }
 
 
@@ -149,6 +164,12 @@ def losses(run: str, behavior: str, episodes: int, seed: int, stochastic: bool, 
         f"({100 * c['lost_at_revisits'] / n:.1f}% "
         f"of the lost; {c['revisits']} such decisions); lost while the shadow had been in its state over "
         f"{stuck} decisions: {c['lost_when_stuck']} ({100 * c['lost_when_stuck'] / n:.1f}%)"
+    )
+    starts, unchanged = c["starts"], c["starts_unchanged"]
+    lines.append(
+        f"forward starts {starts}: {unchanged} ({100 * unchanged / max(1, starts):.1f}%, s) from an "
+        f"observation a reload leaves unchanged, {c['kept_unchanged']} of them after a reload; "
+        f"{starts - unchanged} from others, {c['kept_changed']} of them after a reload"
     )
     return "\n".join(lines)
 
