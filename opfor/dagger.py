@@ -160,6 +160,11 @@ class DaggerConfig:
         "without the reload); above --dagger-horizon, a label breaks a rule only where every action does",
         min=0.0,
     )
+    cost_rules: str = field(
+        "",
+        "comma-separated names of the rules --dagger-rule-cost charges for (empty: every per-decision "
+        "rule of the behavior)",
+    )
     branch: str = field(
         "repeats",
         "the steps --dagger-labels cost-to-go branches at (the others keep the behavior's label): "
@@ -229,6 +234,7 @@ def collect_round(
     horizon: int = 10,
     branch: str = "repeats",
     rule_cost: float = 0.0,
+    cost_rules: tuple[str, ...] = (),
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -258,7 +264,8 @@ def collect_round(
 
     ``labels="cost-to-go"``: after each episode, the steps ``branch`` selects are labelled by
     :class:`CostToGo` (``horizon`` decisions a branch, ``rule_cost`` more for a tried action that
-    breaks a per-decision rule there), the others with the behavior's action;
+    breaks a per-decision rule there: one of ``cost_rules``, or any when it is empty), the others
+    with the behavior's action;
     ``RoundData.branching`` counts what it did.
     """
     from opfor.policies import PolicyAgent
@@ -267,6 +274,9 @@ def collect_round(
 
     shadow = shadow_of(behavior)
     checker = DecisionChecker(decision_rules(behavior), behavior)
+    names = [r.name for r in checker.rules]
+    charged = [names.index(name) for name in cost_rules] if cost_rules else list(range(len(names)))
+    charged_breaks = []
     owed, resync = labels in ("owed", "resync"), labels == "resync"
     agents = {
         mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
@@ -300,7 +310,10 @@ def collect_round(
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
             label_index = shadow.label_index
-            breaking = breaking_actions(checker, n_actions, label_action, label_index, percepts)
+            per_rule = checker.breaking(n_actions, label_action, label_index, percepts)
+            breaking = per_rule.any(axis=1)
+            if cost_to_go:
+                charged_breaks.append(per_rule[:, charged].any(axis=1))
             if (
                 resync
                 and shadow.state != before[0]
@@ -338,7 +351,7 @@ def collect_round(
             episode_obs = np.asarray(cols["obs"][start:])
             disagree = np.asarray(cols["taken"][start:]) != np.asarray(cols["actions"][start:])
             for t in branch_steps(episode_obs, branch, disagree):
-                breaking = cols["breaking"][start + t]
+                breaking = charged_breaks[start + t]
                 # Above the horizon a rule-breaking action costs more than any other branch can:
                 # it is not played out unless every action breaks a rule.
                 skip = breaking if rule_cost > horizon and not breaking.all() else None
@@ -457,11 +470,6 @@ class CostToGo:
                 if terminated or truncated:
                     live.remove(a)
         return cost
-
-
-def breaking_actions(checker, n_actions: int, shadow: int, label: int, percepts: list[float]) -> np.ndarray:
-    """Per action, whether taking it now breaks a rule of ``checker`` (a DecisionChecker)."""
-    return checker.breaking(n_actions, shadow, label, percepts).any(axis=1)
 
 
 def add_round(path: Path, data: RoundData, round_info: dict[str, Any], shard_episodes: int) -> dict[str, Any]:
@@ -707,6 +715,14 @@ def dagger_clone(
             f"recorded with a {behavior.kind}",
             hint="use --dagger-labels shadow",
         )
+    cost_rules = tuple(n.strip() for n in dagger.cost_rules.split(",") if n.strip())
+    known = [r.name for r in decision_rules(behavior)]
+    for name in cost_rules:
+        if name not in known:
+            raise OpforError(
+                f"--dagger-cost-rules: {path} has no per-decision rule '{name}'{did_you_mean(name, known)}",
+                hint=f"its per-decision rules: {', '.join(known) or 'none'}",
+            )
     if dagger.focus > 1 and dagger.labels == "shadow":
         raise OpforError(
             "--dagger-focus weights the steps owed labels ask for; shadow labels owe nothing",
@@ -778,6 +794,7 @@ def dagger_clone(
                 dagger.horizon,
                 dagger.branch,
                 dagger.rule_cost,
+                cost_rules,
             )
             info = add_round(
                 path,
@@ -799,6 +816,7 @@ def dagger_clone(
                                 "horizon": dagger.horizon,
                                 "branch": dagger.branch,
                                 "rule_cost": dagger.rule_cost,
+                                "cost_rules": list(cost_rules),
                             }
                         }
                         if data.branching

@@ -666,6 +666,12 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
     assert "--dagger-labels cost-to-go branches a policy of one observation" in capsys.readouterr().err
     assert main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-branch", "some"]) == 1
     assert "--dagger-branch must be one of repeats, disagreements, all, got 'some'" in capsys.readouterr().err
+    assert (
+        main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-cost-rules", "fire-only"])
+        == 1
+    )
+    err = capsys.readouterr().err
+    assert "has no per-decision rule 'fire-only'" in err and "fire-only-at-enemies" in err
 
 
 def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
@@ -696,6 +702,21 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
     assert breaks[:, FIRE].sum() > 50
     assert (cols["actions"][branched] == np.where(breaks[:, FIRE], cols["actions"][branched], FIRE)).all()
     assert not breaks[np.arange(len(branched)), cols["actions"][branched]].any()
+    # Charged for another rule only, the labels fire again wherever firing is cheapest.
+    other = collect_round(
+        run,
+        behavior,
+        ARENA,
+        2,
+        77,
+        0.0,
+        0,
+        actions="argmax",
+        labels="cost-to-go",
+        rule_cost=1.5,
+        cost_rules=("reload-on-forward",),
+    )
+    np.testing.assert_array_equal(other.columns["actions"][branched], FIRE)
 
 
 def test_branch_steps_are_the_repeats_then_the_disagreements_or_all():
