@@ -54,3 +54,11 @@ def test_settings_are_read_and_bad_ones_refused(tool):
 def test_search_refuses_the_test_seed(tool):
     with pytest.raises(SystemExit, match="validation seeds"):
         tool.main(["search", "--seeds", "0", "1000"])
+
+
+def test_search_plays_the_grid_given(tool, capsys):
+    grid = ["aim=nearest", "search=0", "backoff=0", "clear=15,20"]
+    assert tool.main(["search", "--seeds", "1000", "--episodes", "1", "--grid", *grid]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 3 and all("aim=nearest" in line and "return_1000=" in line for line in lines[:2])
+    assert lines[-1].startswith("best aim=nearest reload=deferred search=0 backoff=0 clear=")

@@ -1,6 +1,6 @@
 """Scripted kill-box policies that keep ``reload-on-forward``: how much return the rule leaves room for.
 
-    python tools/rule_keeping_hunters.py search [--seeds 1000 3000] [--episodes 50]
+    python tools/rule_keeping_hunters.py search [--seeds 1000 3000] [--episodes 50] [--grid KEY=V1,V2 ...]
     python tools/rule_keeping_hunters.py measure aim=smallest-bearing search=45 [--seed 0] [--episodes 50]
 
 A hunter reads the raw ray observation (no percepts, no learning) and keeps the authored habit
@@ -213,6 +213,13 @@ def main(argv: list[str]) -> int:
     search = sub.add_parser("search", help="every setting of the grid, on the validation seeds")
     search.add_argument("--seeds", type=int, nargs="+", default=[1000, 3000])
     search.add_argument("--episodes", type=int, default=50, help="episodes a seed")
+    search.add_argument(
+        "--grid",
+        nargs="*",
+        default=[],
+        metavar="KEY=V1,V2",
+        help="replace one dimension of the grid (e.g. clear=15,20,25 aim=nearest)",
+    )
     one = sub.add_parser("measure", help="one setting on one seed, with the authored rules' rates")
     one.add_argument("setting", nargs="*", help="key=value words; the rest default (HunterConfig)")
     one.add_argument("--seed", type=int, default=0)
@@ -228,9 +235,13 @@ def main(argv: list[str]) -> int:
         return 0
     if 0 in args.seeds:
         raise SystemExit("rule_keeping_hunters: seed 0 holds the test episodes; search on validation seeds")
+    grid = dict(GRID)
+    for word in args.grid:
+        key, _, values = word.partition("=")
+        grid[key] = [getattr(parse_setting([f"{key}={v}"]), key) for v in values.split(",")]
     scored = []
-    for values in itertools.product(*GRID.values()):
-        config = HunterConfig(**dict(zip(GRID, values, strict=True)))
+    for values in itertools.product(*grid.values()):
+        config = HunterConfig(**dict(zip(grid, values, strict=True)))
         per_seed = [play(config, args.episodes, seed) for seed in args.seeds]
         mean = {k: float(np.mean([f[k] for f in per_seed])) for k in per_seed[0]}
         scored.append((mean["return"], config))
