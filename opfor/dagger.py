@@ -73,7 +73,7 @@ from opfor.yamlio import load_yaml_text
 
 ACTION_MODES = ("argmax", "sampled", "both")
 LABELS = ("shadow", "owed", "resync", "cost-to-go")
-BRANCH = ("repeats", "all")
+BRANCH = ("repeats", "disagreements", "all")
 KEEP = ("best", "last", "rules")
 WORK = "dagger"
 STATE = "state.json"
@@ -153,11 +153,21 @@ class DaggerConfig:
         "argmax after it); its cost is the number of them where the behavior would act otherwise",
         min=1,
     )
+    rule_cost: float = field(
+        0.0,
+        "cost-to-go labels: what a tried action costs more when taking it breaks one of the "
+        "behavior's per-decision retention rules at the step (fire with no enemy ahead, forward "
+        "without the reload); above --dagger-horizon, a label breaks a rule only where every action does",
+        min=0.0,
+    )
     branch: str = field(
         "repeats",
         "the steps --dagger-labels cost-to-go branches at (the others keep the behavior's label): "
         "repeats, the steps whose observation its episode shows more than once (every visit, the "
-        "first included: where a policy of one observation cycles), or all",
+        "first included: where a policy of one observation cycles); disagreements, those and the "
+        "steps where the policy acted otherwise than the behavior (once a refit leaves a cycle, "
+        "its first visits are no longer repeats, and the behavior's label there would lead it "
+        "back in); or all",
     )
     rule_loss: float = field(
         0.0,
@@ -218,6 +228,7 @@ def collect_round(
     labels: str = "shadow",
     horizon: int = 10,
     branch: str = "repeats",
+    rule_cost: float = 0.0,
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -246,7 +257,8 @@ def collect_round(
     the policy starts backing, as in the recording, instead of ending a step early.
 
     ``labels="cost-to-go"``: after each episode, the steps ``branch`` selects are labelled by
-    :class:`CostToGo` (``horizon`` decisions a branch), the others with the behavior's action;
+    :class:`CostToGo` (``horizon`` decisions a branch, ``rule_cost`` more for a tried action that
+    breaks a per-decision rule there), the others with the behavior's action;
     ``RoundData.branching`` counts what it did.
     """
     from opfor.policies import PolicyAgent
@@ -324,8 +336,14 @@ def collect_round(
         if cost_to_go:
             started = time.perf_counter()
             episode_obs = np.asarray(cols["obs"][start:])
-            for t in branch_steps(episode_obs, branch):
-                costs = cost_to_go.costs(*branch_points[t], episode_obs[t])
+            disagree = np.asarray(cols["taken"][start:]) != np.asarray(cols["actions"][start:])
+            for t in branch_steps(episode_obs, branch, disagree):
+                breaking = cols["breaking"][start + t]
+                # Above the horizon a rule-breaking action costs more than any other branch can:
+                # it is not played out unless every action breaks a rule.
+                skip = breaking if rule_cost > horizon and not breaking.all() else None
+                costs = cost_to_go.costs(*branch_points[t], episode_obs[t], skip)
+                costs += rule_cost * breaking
                 shadow_action = cols["actions"][start + t]
                 best = cheapest(costs, shadow_action, cols["taken"][start + t])
                 branching["branched"] += 1
@@ -345,14 +363,21 @@ def collect_round(
     )
 
 
-def branch_steps(obs: np.ndarray, branch: str) -> np.ndarray:
-    """The steps of one episode (``obs``: its observations) that cost-to-go labels branch at."""
+def branch_steps(obs: np.ndarray, branch: str, disagree: np.ndarray | None = None) -> np.ndarray:
+    """The steps of one episode that cost-to-go labels branch at (``DaggerConfig.branch``).
+
+    ``obs``: the episode's observations; ``disagree``: per step, whether the policy acted otherwise
+    than the behavior (``branch="disagreements"``).
+    """
     if branch == "all":
         return np.arange(len(obs))
     obs = np.ascontiguousarray(obs)
     keys = obs.view(np.dtype((np.void, obs.dtype.itemsize * obs.shape[1])))[:, 0]
     _, inverse, counts = np.unique(keys, return_inverse=True, return_counts=True)
-    return np.flatnonzero(counts[inverse.ravel()] > 1)
+    selected = counts[inverse.ravel()] > 1
+    if branch == "disagreements":
+        selected |= disagree
+    return np.flatnonzero(selected)
 
 
 def cheapest(costs: np.ndarray, shadow: int, own: int) -> int:
@@ -397,15 +422,16 @@ class CostToGo:
         for env in self.envs:
             env.reset()
 
-    def costs(self, snapshot, memory, obs: np.ndarray) -> np.ndarray:
+    def costs(self, snapshot, memory, obs: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
         """Per action, the disagreements of its branch from ``snapshot`` (inf: a void action).
 
         ``snapshot`` is the arena's before the decision (:meth:`~opfor.arena.KillBoxEnv.snapshot`),
-        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there.
+        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there;
+        ``skip``, per action, not to play out (inf as well).
         """
         import torch
 
-        cost = np.where(void_actions(obs), np.inf, 0.0)
+        cost = np.where(void_actions(obs) | (False if skip is None else skip), np.inf, 0.0)
         live = [a for a in range(len(cost)) if cost[a] == 0]
         root = obs.tobytes()
         current = {a: obs for a in live}
@@ -751,6 +777,7 @@ def dagger_clone(
                 dagger.labels,
                 dagger.horizon,
                 dagger.branch,
+                dagger.rule_cost,
             )
             info = add_round(
                 path,
@@ -766,7 +793,14 @@ def dagger_clone(
                     "labels": dagger.labels,
                     "agreement_in_round": data.agreement,
                     **(
-                        {"branching": {**data.branching, "horizon": dagger.horizon, "branch": dagger.branch}}
+                        {
+                            "branching": {
+                                **data.branching,
+                                "horizon": dagger.horizon,
+                                "branch": dagger.branch,
+                                "rule_cost": dagger.rule_cost,
+                            }
+                        }
                         if data.branching
                         else {}
                     ),

@@ -352,6 +352,17 @@ def test_agreement_losses_count_every_lost_decision_once(sparse):
             seen.add(obs[t].tobytes())
     assert c["revisits"] == revisits
     assert c["lost_at_revisits"] <= min(revisits, c["lost"])
+    actions, names = result.trace.actions, result.trace.action_names
+    forward, reload = names.index("forward"), names.index("reload")
+    starts = kept = unchanged = 0
+    for lo, hi in zip(result.trace.starts[:-1], result.trace.starts[1:], strict=True):
+        for t in range(lo + 1, hi):
+            if actions[t] == forward != actions[t - 1]:
+                starts += 1
+                unchanged += obs[t][-1] == 0
+                kept += actions[t - 1] == reload
+    assert (c["starts"], c["starts_unchanged"]) == (starts, unchanged) and starts > 0
+    assert c["kept_unchanged"] + c["kept_changed"] == kept
 
 
 def test_memoryless_aliases_are_exactly_the_repeated_observations_with_other_actions(sparse):
@@ -654,4 +665,44 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
     assert main([*args, "--policy", "mlp-fs", "--dagger-labels", "cost-to-go"]) == 1
     assert "--dagger-labels cost-to-go branches a policy of one observation" in capsys.readouterr().err
     assert main([*args, "--policy", "mlp", "--dagger-labels", "cost-to-go", "--dagger-branch", "some"]) == 1
-    assert "--dagger-branch must be one of repeats, all, got 'some'" in capsys.readouterr().err
+    assert "--dagger-branch must be one of repeats, disagreements, all, got 'some'" in capsys.readouterr().err
+
+
+def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
+    from opfor.arena.killbox import FIRE
+    from opfor.dagger import CostToGo, branch_steps, collect_round, recorded_behavior
+
+    # Branches where firing is cheapest by one disagreement: fire-only-at-enemies breaks wherever
+    # no enemy is ahead, and a rule cost above that one decides.
+    def fire_is_cheapest(self, snapshot, memory, obs, skip=None):
+        costs = np.ones(int(self.policy.action_space.n))
+        costs[FIRE] = 0.0
+        return costs
+
+    monkeypatch.setattr(CostToGo, "costs", fire_is_cheapest)
+    behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
+    free, ruled = (
+        collect_round(
+            run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", rule_cost=cost
+        )
+        for cost in (0.0, 1.5)
+    )
+    cols = ruled.columns
+    branched = np.concatenate(
+        [start + branch_steps(cols["obs"][start:stop], "repeats") for _, start, stop, *_ in ruled.episodes]
+    )
+    np.testing.assert_array_equal(free.columns["actions"][branched], FIRE)
+    breaks = cols["breaking"][branched]
+    assert breaks[:, FIRE].sum() > 50
+    assert (cols["actions"][branched] == np.where(breaks[:, FIRE], cols["actions"][branched], FIRE)).all()
+    assert not breaks[np.arange(len(branched)), cols["actions"][branched]].any()
+
+
+def test_branch_steps_are_the_repeats_then_the_disagreements_or_all():
+    from opfor.dagger import branch_steps
+
+    obs = np.array([[0, 1], [1, 0], [0, 1], [2, 2], [1, 1]], np.float32)
+    disagree = np.array([False, False, False, True, False])
+    np.testing.assert_array_equal(branch_steps(obs, "repeats"), [0, 2])
+    np.testing.assert_array_equal(branch_steps(obs, "disagreements", disagree), [0, 2, 3])
+    np.testing.assert_array_equal(branch_steps(obs, "all"), np.arange(5))
