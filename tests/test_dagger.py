@@ -359,8 +359,9 @@ def test_agreement_losses_count_every_lost_decision_once(sparse):
         for t in range(lo + 1, hi):
             if actions[t] == forward != actions[t - 1]:
                 starts += 1
-                unchanged += obs[t][-1] == 0
-                kept += actions[t - 1] == reload
+                after_reload = actions[t - 1] == reload
+                unchanged += obs[t - 1 if after_reload else t][-1] == 0
+                kept += after_reload
     assert (c["starts"], c["starts_unchanged"]) == (starts, unchanged) and starts > 0
     assert c["kept_unchanged"] + c["kept_changed"] == kept
 

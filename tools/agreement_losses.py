@@ -67,8 +67,12 @@ def loss_counts(trace: Trace, observations: np.ndarray, stuck: int) -> dict[str,
     prev = np.concatenate([[-1], trace.actions[:-1]])
     prev[trace.starts[:-1]] = -1
     starts = (trace.actions == forward) & (prev != forward) & (prev != -1)
-    unchanged = observations[:, -1] < 0.5  # no shot since the last reload (KillBoxEnv's last value)
+    # Whether a reload at the start's decision changes nothing the policy sees: no shot fired since
+    # the last reload (KillBoxEnv's last value), read where the reload was (a kept start: the
+    # decision before) or would be (a broken one: the start's own).
     kept = starts & (prev == reload)
+    no_shot = observations[:, -1] < 0.5
+    unchanged = np.where(kept, np.concatenate([[False], no_shot[:-1]]), no_shot)
     return {
         "episodes": [
             {
