@@ -67,6 +67,19 @@ def test_shield_never_lets_a_triggering_decision_break_its_rule(weak):
     assert stats["by_rule"]["reload-on-forward"] > 0 and stats["unavoidable"] == 0
 
 
+def test_forced_reloads_plays_a_run_behind_the_shield(weak):
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("forced_reloads", ROOT / "tools" / "forced_reloads.py")
+    tool = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(tool)
+    bare = tool.measure(str(weak.run), episodes=2, seed=5, sampled=True)
+    shielded = tool.measure(str(weak.run), episodes=2, seed=5, sampled=True, shield=["reload-on-forward"])
+    assert bare["broken"] > 0 and "overrides" not in bare
+    assert shielded["starts"] > 5 and shielded["broken"] == 0 and shielded["rule_rate"] == 1.0
+    assert shielded["overrides"] > 0 and shielded["forced_cost"] == 0.0
+
+
 def test_shield_refuses_rules_it_cannot_enforce(tmp_path):
     from opfor.refinement.shield import shield_rules
 

@@ -1,6 +1,7 @@
 """What keeping ``reload-on-forward`` costs, measured on a policy's own trajectories.
 
     python tools/forced_reloads.py SOURCE [SOURCE ...] [--episodes 50] [--seed 0] [--sampled]
+        [--shield RULE ...]
 
 SOURCE is a run dir or a behavior file. Each is rolled out on the episodes of ``opfor run
 --seed S`` and, per episode, the tool counts the decisions that start moving forward, those that
@@ -15,7 +16,9 @@ the forward step. ``kills``, ``paid_reloads``, ``misses``, ``friendly_kills`` an
 return is made of. ``rule_rate_lo`` and ``rule_rate_hi`` bound the rule's rate with a 95% bootstrap
 over the episodes (a policy's breaks come in bursts, one episode dithering at an obstacle, so the
 episodes, not the forward starts, are the independent draws); ``return_lo`` and ``return_hi``
-bound the mean return, from the same draws. One line per source,
+bound the mean return, from the same draws. With ``--shield RULE`` a run plays behind the shield
+of its recorded behavior, as ``opfor retention RUN --shield RULE`` and a shielded export do, and
+``overrides`` counts the decisions the shield changed an episode. One line per source,
 ``name metric=value ...``.
 """
 
@@ -50,14 +53,24 @@ EVENT_COUNTS = {
 }
 
 
-def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, float]:
+def measure(
+    spec: str, episodes: int, seed: int, sampled: bool, shield: list[str] | None = None
+) -> dict[str, float]:
     """Per-episode means of the forward starts, the rule's verdicts and the forced reloads' price."""
     source = load_source(spec, stochastic=sampled, seed=seed)
     arena = source.arena or ArenaConfig()
+    agent = source.agent
+    if shield:
+        from opfor.policies import load_run
+        from opfor.refinement.shield import ShieldedAgent, run_behavior, shield_rules
+
+        behavior = source.behavior or run_behavior(load_run(spec))
+        agent = ShieldedAgent(agent, behavior, shield_rules(behavior, shield))
     per_episode: list[dict[str, float]] = []
     counts: dict[str, float] = {}
     prev = [-1]
     prev_obs = [np.zeros(0)]
+    overridden = [0]
 
     def on_step(env, obs: np.ndarray, action: int, reward: float) -> None:
         shot_since_reload = obs[-1] > 0.5  # the observation's last value (KillBoxEnv's docstring)
@@ -88,10 +101,14 @@ def measure(spec: str, episodes: int, seed: int, sampled: bool) -> dict[str, flo
             counts.update(dict.fromkeys(EVENT_COUNTS, 0))
             counts["return"] = 0.0
             prev[0] = -1
-            source.agent.reset()
+            overridden[0] = agent.stats.overrides if shield else 0
+            agent.reset()
 
         def act(self, obs, percepts):
-            return source.agent.act(obs, percepts)
+            action = agent.act(obs, percepts)
+            if shield:
+                counts["overrides"] = agent.stats.overrides - overridden[0]
+            return action
 
     rollout(Counting(), arena, episodes, seed, on_step=on_step)
     per_episode.append(dict(counts))
@@ -115,12 +132,13 @@ def main(argv: list[str]) -> int:
     p.add_argument("--episodes", type=int, default=50)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--sampled", action="store_true", help="sample the policies' actions")
+    p.add_argument("--shield", action="append", metavar="RULE", help="play runs behind this rule's shield")
     args = p.parse_args(argv)
     from opfor.threads import use_torch_threads
 
     use_torch_threads()  # the rollout asks for one action at a time: more threads only wait
     for spec in args.sources:
-        m = measure(spec, args.episodes, args.seed, args.sampled)
+        m = measure(spec, args.episodes, args.seed, args.sampled, args.shield)
         mode = "sampled" if args.sampled else "argmax"
         figures = " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items())
         print(f"forced_reloads source={spec} mode={mode} {figures}")
