@@ -80,6 +80,30 @@ def test_forced_reloads_plays_a_run_behind_the_shield(weak):
     assert shielded["overrides"] > 0 and shielded["forced_cost"] == 0.0
 
 
+def test_a_penalised_proposal_costs_its_penalty_behind_the_shield():
+    """The arena takes the shield's action, so the proposal, not what was taken, pays --retain-penalty."""
+    from opfor.arena import ACTIONS, KillBoxEnv
+    from opfor.policies.history import HistoryWrapper
+    from opfor.refinement.costs import RuleCosts, penalised_rules
+    from opfor.refinement.shield import ShieldWrapper, shield_rules
+    from opfor.retention.rules import load_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    kept = penalised_rules([r for r in load_rules(behavior) if r.name == "reload-on-forward"])
+    shielded = shield_rules(behavior, ["reload-on-forward"])
+    costs = RuleCosts(HistoryWrapper(KillBoxEnv(config=ARENA), 4), kept, behavior, 2.0, ARENA)
+    env = ShieldWrapper(costs, behavior, shielded, ARENA, charged=[(0, 0)], penalty=2.0)
+    env.reset(seed=3)
+    seen = []
+    for name in ["turn_left", "forward", "forward", "reload", "forward", "turn_left", "forward"]:
+        _, _, _, _, info = env.step(ACTIONS.index(name))
+        seen.append((info["shield_override"], info["retention_penalty"], float(info["retention_cost"][0])))
+    # Each breaking start is overridden and pays 2 (the second one too: the shield took the
+    # machine's action, not a reload); the start after a reload is free.
+    free, paid = (0.0, 0.0, 0.0), (1.0, 2.0, 1.0)
+    assert seen[:5] == [free, paid, paid, free, free] and seen[6] == paid
+
+
 def test_shield_refuses_rules_it_cannot_enforce(tmp_path):
     from opfor.refinement.shield import shield_rules
 
@@ -215,7 +239,7 @@ def test_in_training_a_proposal_the_shield_overrides_is_charged_to_the_constrain
     run = load_run(weak.run)
 
     def wrap(env):
-        return ShieldWrapper(RuleCosts(env, rules, behavior, 0.0, ARENA), behavior, rules, ARENA, [0])
+        return ShieldWrapper(RuleCosts(env, rules, behavior, 0.0, ARENA), behavior, rules, ARENA, [(0, 0)])
 
     env = make_env(run.policy_config, 1, arena=ARENA, seed=3, wrapper=wrap)
     env.reset()

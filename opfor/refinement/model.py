@@ -83,10 +83,11 @@ def _wrapper(plan: Plan) -> Callable | None:
     from opfor.refinement.shield import ShieldWrapper
 
     behavior, rules, arena = plan.behavior, plan.shield, plan.arena
-    # A constrained shielded rule is charged for what the policy proposed (ShieldWrapper).
-    names = [r.name for r in plan.constrained]
-    charged = [names.index(r.name) for r in rules if r.name in names]
-    return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena, charged)
+    # A shielded rule that is constrained or penalised is charged for what the policy proposed.
+    names = [r.name for r in _costed_rules(plan)]
+    charged = [(k, names.index(r.name)) for k, r in enumerate(rules) if r.name in names]
+    penalty = plan.config.retain.penalty
+    return lambda env: ShieldWrapper(costs(env) if costs else env, behavior, rules, arena, charged, penalty)
 
 
 def _shaping_wrapper(plan: Plan) -> Callable | None:
@@ -105,24 +106,31 @@ def _costs_wrapper(plan: Plan, inner: Callable | None) -> Callable | None:
     cfg = plan.config
     if cfg.retain.penalty <= 0 and not plan.constrained:
         return inner
-    from opfor.refinement.costs import RuleCosts, penalised_rules
+    from opfor.refinement.costs import RuleCosts
 
-    rules = plan.constrained
-    if cfg.retain.penalty > 0:
-        penalised = penalised_rules(plan.rules)
-        # The constraint's rules are the penalised ones, and the shielded ones beside them.
-        rules = rules or penalised
-        if not rules:
-            raise OpforError(
-                "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
-                hint="name a per-decision rule (one with when/expect) in --retain",
-            )
+    rules = _costed_rules(plan)
     behavior, arena, penalty = plan.behavior, plan.arena, cfg.retain.penalty
     # The expected cost needs, at every decision, which actions would break which rule.
     price = cfg.constraint.expected_cost > 0 and bool(plan.constrained)
     if inner is None:
         return lambda env: RuleCosts(env, rules, behavior, penalty, arena, price)
     return lambda env: RuleCosts(inner(env), rules, behavior, penalty, arena, price)
+
+
+def _costed_rules(plan: Plan) -> list:
+    """The rules whose costs the arena reports: the constraint's, else the penalised ones."""
+    if plan.constrained or plan.config.retain.penalty <= 0:
+        return plan.constrained
+    from opfor.refinement.costs import penalised_rules
+
+    # The constraint's rules are the penalised ones, and the shielded ones beside them.
+    rules = penalised_rules(plan.rules)
+    if not rules:
+        raise OpforError(
+            "--retain-penalty charges for per-decision rules, but every --retain rule is per episode",
+            hint="name a per-decision rule (one with when/expect) in --retain",
+        )
+    return rules
 
 
 def _regulariser(plan: Plan, policy: OpforPolicy) -> BCRegulariser:

@@ -210,9 +210,12 @@ class ShieldWrapper(gym.Wrapper):
 
     Wraps a kill-box whose observation is the policy's window (its last row is the decision's
     observation). ``info["shield_override"]`` is 1 at a decision the shield changed. ``charged``
-    maps each shielded rule to its index in ``info["retention_cost"]`` (the constraint's rules,
-    reported by :class:`~opfor.refinement.costs.RuleCosts` inside this wrapper, on the action
-    taken); those entries are replaced by the verdict on the action *proposed*.
+    pairs a shielded rule's index with its index in ``info["retention_cost"]`` (the constraint's
+    or the penalised rules, reported by :class:`~opfor.refinement.costs.RuleCosts` inside this
+    wrapper, on the action taken); those entries are replaced by the verdict on the action
+    *proposed*, and ``penalty`` is charged per rule the proposal broke (the action taken broke
+    none that the shield could keep), so that a proposal the shield overrides costs what taking it
+    would have.
     """
 
     def __init__(
@@ -221,11 +224,13 @@ class ShieldWrapper(gym.Wrapper):
         behavior: Behavior,
         rules: list,
         arena: ArenaConfig,
-        charged: list[int] | None = None,
+        charged: list[tuple[int, int]] | None = None,
+        penalty: float = 0.0,
     ):
         super().__init__(env)
         self.shield = Shield(behavior, rules, int(env.action_space.n))
         self.charged = charged or []
+        self.penalty = penalty
         self.reader = PerceptReader(arena)
         self.percepts: list[float] = []
 
@@ -243,9 +248,14 @@ class ShieldWrapper(gym.Wrapper):
         info["shield_override"] = float(taken != int(action))
         if self.charged:
             triggered, broken = self.shield.proposal
-            for k, j in enumerate(self.charged):
+            charge = 0.0
+            for k, j in self.charged:
+                charge += self.penalty * (float(broken[k]) - float(info["retention_cost"][j]))
                 info["retention_trigger"][j] = float(triggered[k])
                 info["retention_cost"][j] = float(broken[k])
+            if charge:
+                reward = float(reward) - charge
+                info["retention_penalty"] = info.get("retention_penalty", 0.0) + charge
             if broken.any():
                 # The correction moves the proposal to what the shield let through.
                 info["retention_allowed"] = np.eye(self.shield.n_actions, dtype=bool)[taken]
