@@ -38,6 +38,7 @@ from opfor.arena.killbox import (
     EVENT_RELOAD,
     EVENT_WALL_HIT,
 )
+from opfor.errors import OpforError
 from opfor.evaluate import rollout
 from opfor.retention.check import load_source
 
@@ -138,7 +139,15 @@ def main(argv: list[str]) -> int:
 
     use_torch_threads()  # the rollout asks for one action at a time: more threads only wait
     for spec in args.sources:
-        m = measure(spec, args.episodes, args.seed, args.sampled, args.shield)
+        try:
+            m = measure(spec, args.episodes, args.seed, args.sampled, args.shield)
+        except OpforError as exc:  # a run without its behavior, an unknown rule: the CLI's message
+            from opfor.cli import print_diagnostics
+
+            print_diagnostics(exc.diagnostics)
+            if exc.hint:
+                print(f"hint: {exc.hint}", file=sys.stderr)
+            return 1
         mode = "sampled" if args.sampled else "argmax"
         figures = " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items())
         print(f"forced_reloads source={spec} mode={mode} {figures}")
