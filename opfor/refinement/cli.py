@@ -90,7 +90,7 @@ NEGATIVE_HELP = {
     "--constant-lr": "keep the learning rate constant instead of decaying it to 0",
 }
 METAVARS = {
-    "--select": "best|last",
+    "--select": "best|best-both|last",
     "--retain": "RULE>=X",
     "--shield": "RULE",
     "--dataset": "DIR",

@@ -22,7 +22,7 @@ from opfor.policies import PolicyConfig
 from opfor.typedconfig import field, parse_dataclass, to_plain
 from opfor.yamlio import load_yaml_file, load_yaml_text
 
-SELECT = ("best", "last")
+SELECT = ("best", "best-both", "last")
 
 
 @dataclass(frozen=True)
@@ -115,7 +115,8 @@ class EvalConfig:
     both_modes: bool = field(
         False,
         "evaluation points also play their episodes in the other mode (argmax and sampled), and the "
-        "gate requires every --retain rule in both; the return chosen on stays the selection mode's",
+        "gate requires every --retain rule in both; the return chosen on stays the selection mode's "
+        "unless select is 'best-both'",
     )
 
 
@@ -245,7 +246,11 @@ class RefineConfig:
     checkpoint_every: int = field(
         0, "decisions between resumable checkpoints besides the evaluation points; 0: only those", min=0
     )
-    select: str = field("best", "final policy: 'best' (highest mean return) or 'last' evaluation point")
+    select: str = field(
+        "best",
+        "final policy: 'best' (highest mean return), 'best-both' (highest mean of the argmax and "
+        "sampled returns; needs --gate-both-modes) or 'last' evaluation point",
+    )
     from_scratch: bool = field(False, "train a fresh 'policy' network with PPO alone (the paper's MLP row)")
     policy: PolicyConfig = field(PolicyConfig(), "the network trained from scratch (from_scratch only)")
     arena: str = field("", "arena file for from-scratch training; empty: the built-in kill-box")
@@ -283,6 +288,11 @@ def check_config(cfg: RefineConfig, where: Location | None = None) -> RefineConf
     _check_bounds(cfg, "", diags, where)
     if cfg.select not in SELECT:
         diags.error(where, f"'select' must be one of {', '.join(SELECT)}, got '{cfg.select}'")
+    if cfg.select == "best-both" and not cfg.eval.both_modes:
+        diags.error(
+            where,
+            "'select: best-both' scores the points in both modes: set 'eval.both_modes' (--gate-both-modes)",
+        )
     if cfg.ppo.batch_size > cfg.rollout_size:
         diags.error(
             where,

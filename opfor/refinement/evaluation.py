@@ -65,6 +65,12 @@ class EvalPoint:
         """Mean return over the point's episodes."""
         return float(self.summary["mean"])
 
+    def score(self, select: str) -> float:
+        """What the gate ranks the point by: its mean return, or with ``best-both`` both modes' mean."""
+        if select == "best-both":
+            return (self.mean + float(self.summary["mean_other_mode"])) / 2
+        return self.mean
+
     @property
     def passed(self) -> bool:
         """Every --retain requirement met (vacuously true without requirements)."""
@@ -145,7 +151,7 @@ class Evaluator:
     def __call__(self, policy: OpforPolicy, path: Path) -> tuple[dict[str, float], dict[str, dict[str, Any]]]:
         """The Table-2 summary of the episodes' returns and each rule's verdict (both modes: module doc)."""
         summary, verdicts = self.play(policy, path, self.deterministic)
-        if not (self.both_modes and self.rules):
+        if not self.both_modes:
             return summary, verdicts
         other_summary, other = self.play(policy, path, not self.deterministic)
         mode = "sampled" if self.deterministic else "argmax"
@@ -258,7 +264,7 @@ class Selection:
 
 
 def choose(points: list[EvalPoint], select: str = "best") -> Selection:
-    """The gate: the best-returning (``select='best'``) or latest point meeting every requirement.
+    """The gate: the best-returning (``select`` best, best-both) or latest point meeting every requirement.
 
     Ties go to the earlier point. When no point meets every requirement, the same choice is made
     over all points and ``gate_passed`` is False.
@@ -272,10 +278,12 @@ def choose(points: list[EvalPoint], select: str = "best") -> Selection:
     def pick(pool: list[EvalPoint]) -> EvalPoint:
         if select == "last":
             return pool[-1]
-        return max(pool, key=lambda p: (p.mean, -p.steps))
+        return max(pool, key=lambda p: (p.score(select), -p.steps))
 
     chosen = pick(pool)
-    what = "highest mean return" if select == "best" else "latest"
+    what = {"best": "highest mean return", "best-both": "highest mean return over both modes"}.get(
+        select, "latest"
+    )
     where = f"{len(points)} evaluation points"
     if not gated:
         reason = f"the {what} of {where}"
@@ -286,7 +294,9 @@ def choose(points: list[EvalPoint], select: str = "best") -> Selection:
     rejected = [
         {"steps": p.steps, "mean": p.mean, "failed": p.failures}
         for p in points
-        if not p.passed and passing and (p.mean > chosen.mean if select == "best" else p.steps > chosen.steps)
+        if not p.passed
+        and passing
+        and (p.steps > chosen.steps if select == "last" else p.score(select) > chosen.score(select))
     ]
     if rejected:
         reason += "; refused " + ", ".join(f"step {r['steps']} ({'; '.join(r['failed'])})" for r in rejected)
