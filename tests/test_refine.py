@@ -98,7 +98,12 @@ def test_config_relations_are_checked(tmp_path):
     with pytest.raises(OpforError) as err:
         load_refine_config(path)
     assert "'ppo.batch_size' (256) is larger than a rollout (ppo.n_steps 64 x envs 2 = 128)" in str(err.value)
-    assert "'select' must be one of best, last, got 'worst'" in str(err.value)
+    assert "'select' must be one of best, best-both, last, got 'worst'" in str(err.value)
+    path.write_text("select: best-both\n")
+    with pytest.raises(
+        OpforError, match=r"scores the points in both modes: set 'eval.both_modes' \(--gate-both"
+    ):
+        load_refine_config(path)
 
 
 def test_config_file_round_trip(tmp_path):
@@ -175,6 +180,20 @@ def test_gate_in_both_modes_refuses_a_point_whose_other_mode_breaks_the_rule():
     assert points[2].failures == ["reload-on-forward 97.0% < 98.0%"]
 
 
+def test_gate_best_both_ranks_points_by_the_mean_of_both_modes():
+    def point(steps: int, argmax: float, sampled: float, rate: float = 0.99) -> EvalPoint:
+        p = _point(steps, argmax, rate)
+        p.summary["mean_other_mode"] = sampled
+        return p
+
+    points = [point(0, 66, 60), point(10, 64, 65), point(20, 70, 70, rate=0.5), point(30, 63, 66)]
+    assert choose(points, "best").point.steps == 0
+    sel = choose(points, "best-both")
+    assert sel.point.steps == 10 and sel.gate_passed
+    assert "highest mean return over both modes of the 3 of 4 evaluation points" in sel.reason
+    assert [r["steps"] for r in sel.rejected] == [20]
+
+
 def test_evaluation_points_in_both_modes(tiny, tmp_path):
     """--gate-both-modes: each point plays the episodes sampled beside argmax, on the line and in the csv."""
     from opfor.refinement.evaluation import Evaluator
@@ -188,13 +207,23 @@ def test_evaluation_points_in_both_modes(tiny, tmp_path):
     assert v["other"]["mode"] == "sampled" and v["other"]["rate"] == sampled["reload-on-forward"]["rate"]
     assert summary["mean_other_mode"] == sampled_summary["mean"]
     assert v["passed"] == (v["passed_in_mode"] and sampled["reload-on-forward"]["passed"])
+    no_rules, _ = Evaluator(ARENA, 2, 0, both_modes=True)(policy, tiny.good)
+    assert no_rules["mean_other_mode"] == sampled_summary["mean"]
     cfg = quick(
-        steps=1024, retain__rules=["reload-on-forward>=0.5"], retain__constrain=False, eval__both_modes=True
+        steps=1024,
+        retain__rules=["reload-on-forward>=0.5"],
+        retain__constrain=False,
+        eval__both_modes=True,
+        select="best-both",
     )
     run = refine(tiny.good, tmp_path / "b", cfg, progress=False, lines=False)
     header = (run.path / "evaluations.csv").read_text().splitlines()[0].split(",")
     assert {"mean_return_other_mode", "rate_other_mode:reload-on-forward"} <= set(header)
     assert run.metrics["evaluations"][0]["rules"]["reload-on-forward"]["other"]["mode"] == "sampled"
+    points = [EvalPoint.from_json(p) for p in run.metrics["evaluations"]]
+    pool = [p for p in points if p.passed] or points
+    chosen = max(pool, key=lambda p: (p.mean + p.summary["mean_other_mode"], -p.steps))
+    assert run.metrics["selection"]["steps"] == chosen.steps
 
 
 def test_without_requirements_best_return_ties_to_earliest():
