@@ -71,6 +71,13 @@ def existing_path(text: str) -> Path:
     return p
 
 
+def print_error(exc: OpforError) -> None:
+    """A user error as the CLI shows it: its diagnostics, then its hint."""
+    print_diagnostics(exc.diagnostics)
+    if exc.hint:
+        print(f"hint: {exc.hint}", file=sys.stderr)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``opfor`` console script; returns the exit status."""
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -79,9 +86,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         status = args.func(args)
     except OpforError as exc:
-        print_diagnostics(exc.diagnostics)
-        if exc.hint:
-            print(f"hint: {exc.hint}", file=sys.stderr)
+        print_error(exc)
         return EXIT_USER_ERROR
     except BrokenPipeError:
         # `opfor show ... | head`: the reader left; say nothing more and keep the pipe closed.

@@ -221,9 +221,7 @@ def test_evaluation_points_in_both_modes(tiny, tmp_path):
     assert {"mean_return_other_mode", "rate_other_mode:reload-on-forward"} <= set(header)
     assert run.metrics["evaluations"][0]["rules"]["reload-on-forward"]["other"]["mode"] == "sampled"
     points = [EvalPoint.from_json(p) for p in run.metrics["evaluations"]]
-    pool = [p for p in points if p.passed] or points
-    chosen = max(pool, key=lambda p: (p.mean + p.summary["mean_other_mode"], -p.steps))
-    assert run.metrics["selection"]["steps"] == chosen.steps
+    assert run.metrics["selection"]["steps"] == choose(points, "best-both").point.steps
 
 
 def test_without_requirements_best_return_ties_to_earliest():

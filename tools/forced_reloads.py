@@ -142,11 +142,9 @@ def main(argv: list[str]) -> int:
         try:
             m = measure(spec, args.episodes, args.seed, args.sampled, args.shield)
         except OpforError as exc:  # a run without its behavior, an unknown rule: the CLI's message
-            from opfor.cli import print_diagnostics
+            from opfor.cli import print_error
 
-            print_diagnostics(exc.diagnostics)
-            if exc.hint:
-                print(f"hint: {exc.hint}", file=sys.stderr)
+            print_error(exc)
             return 1
         mode = "sampled" if args.sampled else "argmax"
         figures = " ".join(f"{k}={v:.4f}" if "rate" in k else f"{k}={v:.2f}" for k, v in m.items())

@@ -143,7 +143,7 @@ class Refinement:
         """Short text for the progress bar."""
         if not self.points:
             return ""
-        best = max(p.mean for p in self.points)
+        best = max(p.score(self.cfg.select) for p in self.points)  # what the gate ranks by
         warm = "  critic warm-up" if self.model.warming_up else ""
         lambdas = ""
         if self.model.constraint is not None and self.model.constraint.last:
