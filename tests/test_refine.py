@@ -224,6 +224,24 @@ def test_evaluation_points_in_both_modes(tiny, tmp_path):
     assert run.metrics["selection"]["steps"] == choose(points, "best-both").point.steps
 
 
+def test_a_refined_source_chosen_on_the_gates_episodes_gets_a_note(tiny, tmp_path, capsys):
+    cfg = quick(steps=1024, eval__every=1024)
+    first = refine(tiny.good, tmp_path / "first", cfg, progress=False, lines=False)
+    args = ["--steps", "1024", "--envs", "4", "--n-steps", "256", "--critic-warmup-steps", "0"]
+    args += ["--eval-every", "1024", "--eval-episodes", "2", "--final-episodes", "2", "--no-progress"]
+    assert main(["refine", str(first.path), "--out", str(tmp_path / "same"), *args]) == 0
+    err = capsys.readouterr().err
+    assert f"note: {first.path} was chosen on the evaluation episodes of seed 1000, which this gate" in err
+    assert "--eval-seed N" in err
+    assert (
+        main(["refine", str(first.path), "--out", str(tmp_path / "fresh"), "--eval-seed", "2000", *args]) == 0
+    )
+    assert "note:" not in capsys.readouterr().err
+    # A clone was chosen on no evaluation episodes.
+    assert main(["refine", str(tiny.good), "--out", str(tmp_path / "clone"), *args]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
 def test_without_requirements_best_return_ties_to_earliest():
     sel = choose([_point(0, 30), _point(10, 40), _point(20, 40)], "best")
     assert sel.point.steps == 10 and sel.gate_passed and sel.rejected == []

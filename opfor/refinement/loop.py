@@ -138,6 +138,8 @@ class Refinement:
         self.t0 = time.perf_counter()
         for name, why in plan.gated_only.items():
             self.progress.print(f"{name}: gated, not constrained: {why}")
+        for note in plan.notes:
+            self.progress.print(f"note: {note}")
 
     def status(self) -> str:
         """Short text for the progress bar."""

@@ -34,6 +34,7 @@ class Plan:
     constrained: list = field(default_factory=list)  # the rules PPO is constrained by
     gated_only: dict[str, str] = field(default_factory=dict)  # rule -> why it is only gated
     shield: list = field(default_factory=list)  # the rules the shield enforces
+    notes: list[str] = field(default_factory=list)  # printed once before training
 
 
 def resolve_source(
@@ -89,8 +90,37 @@ def make_plan(source: Run | None, out: Path, cfg: RefineConfig) -> Plan:
             # PPO learns from the action it proposed: a proposal the shield overrides is charged as a
             # broken rule, at the rule's --retain threshold, else its own.
             constrained += [r for r in shield if r.name not in {c.name for c in constrained}]
+    notes = [note] if (note := reused_selection_episodes(source, cfg)) else []
     return Plan(
-        cfg, out, source, arena, policy_config, dataset, behavior, rules, constrained, gated_only, shield
+        cfg,
+        out,
+        source,
+        arena,
+        policy_config,
+        dataset,
+        behavior,
+        rules,
+        constrained,
+        gated_only,
+        shield,
+        notes,
+    )
+
+
+def reused_selection_episodes(source: Run | None, cfg: RefineConfig) -> str | None:
+    """A note when ``source`` is a refined run chosen on the episodes this refinement's gate plays."""
+    if source is None or source.info.get("made_by") != "opfor refine":
+        return None
+    made = source.config.get("refine", {})
+    chosen_on = made.get("eval", {}).get("seed")
+    if made.get("select") == "last" or chosen_on != cfg.eval.seed:
+        return None
+    # The gate's first point is the source itself. It was the best of its own run's points on these
+    # episodes, so its score there is high partly by the draw, and later points must beat that draw.
+    return (
+        f"{source.path} was chosen on the evaluation episodes of seed {chosen_on}, which this gate plays "
+        "too: its first point (the source) scores high there partly by that choice; --eval-seed N "
+        "(not a test seed) gives the gate fresh episodes"
     )
 
 
