@@ -92,18 +92,18 @@ def make_plan(source: Run | None, out: Path, cfg: RefineConfig) -> Plan:
             constrained += [r for r in shield if r.name not in {c.name for c in constrained}]
     notes = [note] if (note := reused_selection_episodes(source, cfg)) else []
     return Plan(
-        cfg,
-        out,
-        source,
-        arena,
-        policy_config,
-        dataset,
-        behavior,
-        rules,
-        constrained,
-        gated_only,
-        shield,
-        notes,
+        config=cfg,
+        out=out,
+        source=source,
+        arena=arena,
+        policy_config=policy_config,
+        dataset=dataset,
+        behavior=behavior,
+        rules=rules,
+        constrained=constrained,
+        gated_only=gated_only,
+        shield=shield,
+        notes=notes,
     )
 
 
