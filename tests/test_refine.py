@@ -119,6 +119,13 @@ def test_cli_rejects_negative_steps(tiny, tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+def test_an_entropy_penalty_is_a_setting_within_bounds(tiny, tmp_path, capsys):
+    # Below 0 the entropy term sharpens the policy (docs/results.md, tenth session); -0.1 at most.
+    assert quick(ppo__ent_coef=-0.01).ppo.ent_coef == -0.01
+    assert main(["refine", str(tiny.good), "--out", str(tmp_path / "o"), "--ent-coef", "-0.5"]) == 1
+    assert "--ent-coef must be at least -0.1, got -0.5" in capsys.readouterr().err
+
+
 def test_not_a_clone(tmp_path, capsys):
     (tmp_path / "plain").mkdir()
     with pytest.raises(OpforError, match="not a run directory"):

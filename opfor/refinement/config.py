@@ -39,7 +39,9 @@ class PPOConfig:
     batch_size: int = field(256, "minibatch size of the PPO updates", min=2)
     n_epochs: int = field(4, "passes over each rollout", min=1)
     clip_range: float = field(0.1, "PPO's probability-ratio clip (eq. 19's epsilon)", min=0.0)
-    ent_coef: float = field(0.0, "entropy bonus weight", min=0.0)
+    ent_coef: float = field(
+        0.0, "entropy bonus weight; below 0 an entropy penalty, which sharpens the policy", min=-0.1
+    )
     vf_coef: float = field(0.5, "value-loss weight (eq. 22 uses 1)", min=0.0)
     max_grad_norm: float = field(0.5, "gradient-norm clip", min=0.0)
     gamma: float = field(0.99, "discount factor", min=0.0, max=1.0)
