@@ -238,7 +238,11 @@ def test_sampled_actions_follow_the_distribution(exported):
     agent = runtime.add()
     obs = KillBoxEnv(config=small_arena()).reset(seed=0)[0][None]
     rng = np.random.default_rng(0)
-    draws = np.array([runtime.act([agent], obs, rng=rng)[0] for _ in range(4000)])
+    draws = []
+    for _ in range(4000):  # each a first decision: the one after a reload would not draw a reload
+        runtime.reset(agent)
+        draws.append(runtime.act([agent], obs, rng=rng)[0])
+    draws = np.array(draws)
     freq = np.bincount(draws, minlength=7) / len(draws)
     np.testing.assert_allclose(freq, runtime.probs[0], atol=0.03)
 
@@ -317,3 +321,44 @@ def test_no_agent_fires_an_empty_magazine(exported, dataset, tmp_path):
     np.testing.assert_array_equal(guarded.act(ids, full), plain.act(ids, full))
     np.testing.assert_array_equal(guarded.probs, plain.probs)
     assert (plain.probs[:, FIRE] > 0.5).all()
+
+
+def test_no_agent_reloads_twice_in_a_row(exported, tmp_path):
+    """A policy made to prefer reloading everywhere, played through an episode: argmax and sampled,
+    the runtime and PolicyAgent never reload right after a reload (and take the same actions); with
+    dry_fire=True the argmax reloads at every decision, as the loop did."""
+    import copy
+
+    from opfor.arena import repeated_reloads
+    from opfor.arena.killbox import RELOAD
+
+    run = copy.deepcopy(exported["mlp"][0])
+    with torch.no_grad():
+        run.policy.action_net.bias[RELOAD] += 8.0
+    path = export_onnx(run, tmp_path / "reloader.onnx")
+    pairs = repeated_reloads(np.array([RELOAD, RELOAD, 1]), np.array([RELOAD, 1, RELOAD]))
+    assert pairs.tolist() == [True, False, False]
+    runtime, plain = PolicyRuntime(path, max_agents=1), PolicyRuntime(path, max_agents=1, dry_fire=True)
+    agent, other = runtime.add(), plain.add()
+    for deterministic in (True, False):
+        env = KillBoxEnv(config=replace(small_arena(), episode_steps=200))
+        obs, _ = env.reset(seed=3)
+        policy_agent, rng = PolicyAgent(run, deterministic=deterministic, seed=5), np.random.default_rng(5)
+        runtime.reset(agent)
+        taken, batched = [], []
+        for _ in range(200):
+            action = policy_agent.act(obs)
+            batched.append(runtime.act([agent], obs[None], rng=None if deterministic else rng)[0])
+            taken.append(action)
+            obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+        for actions in (np.array(taken), np.array(batched)):
+            assert not repeated_reloads(actions[1:], actions[:-1]).any()
+            assert (actions == RELOAD).mean() > 0.3  # it still reloads wherever the one before was not one
+        if deterministic:
+            assert taken == batched
+    obs = env.reset(seed=3)[0][None]
+    assert [plain.act([other], obs)[0] for _ in range(5)] == [RELOAD] * 5
+    unguarded = PolicyAgent(run, dry_fire=True)
+    assert [unguarded.act(obs[0]) for _ in range(5)] == [RELOAD] * 5

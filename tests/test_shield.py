@@ -263,3 +263,37 @@ def test_in_training_a_proposal_the_shield_overrides_is_charged_to_the_constrain
     # (a reload), so the shield does not hold the arena in a loop of stand-ins (a noop was first).
     assert VOCABULARY.actions.index("noop") not in taken
     env.close()
+
+
+def test_the_shielded_export_skips_void_actions_as_the_python_agent(weak, tmp_path):
+    """A policy made to prefer reloading, and one made to prefer firing (so its magazine empties):
+    the exported graph never proposes a reload right after a reload or a dry fire, and chooses the
+    Python ShieldedAgent's action at every decision."""
+    import copy
+
+    import numpy as np
+
+    from opfor.arena import KillBoxEnv
+    from opfor.arena.killbox import FIRE, RELOAD
+    from opfor.export import check_shielded_export, export_onnx
+    from opfor.refinement.shield import shield_rules
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    rules = shield_rules(behavior, ["reload-on-forward"])
+    for preferred in (RELOAD, FIRE):
+        run = copy.deepcopy(load_run(weak.run))
+        with torch.no_grad():
+            run.policy.action_net.bias[preferred] += 8.0
+        path = export_onnx(run, tmp_path / f"prefers-{preferred}.onnx", shield=(behavior, rules))
+        c = check_shielded_export(run, path, behavior, rules, 300)
+        assert c["agree"] == c["total"] == 300, (preferred, c)
+        agent = PolicyAgent(run)
+        env = KillBoxEnv(config=run.arena)
+        obs, _ = env.reset(seed=1)
+        taken = []
+        for _ in range(300):
+            taken.append(agent.act(obs))
+            obs, *_ = env.step(taken[-1])
+        taken = np.array(taken)
+        assert not ((taken[1:] == RELOAD) & (taken[:-1] == RELOAD)).any()
+        assert env.stats.dry_fires == 0

@@ -4,9 +4,11 @@ from opfor.arena.config import ArenaConfig, load_arena
 from opfor.arena.killbox import (
     ACTIONS,
     EVENT_NAMES,
+    RELOAD_MASK,
     EpisodeStats,
     KillBoxEnv,
     episode_seed,
+    repeated_reloads,
     void_actions,
     without_void,
 )
@@ -37,6 +39,7 @@ __all__ = [
     "EVENT_NAMES",
     "PERCEPTS",
     "PERCEPT_NAMES",
+    "RELOAD_MASK",
     "VOCABULARY",
     "ArenaConfig",
     "EpisodeStats",
@@ -45,6 +48,7 @@ __all__ = [
     "episode_seed",
     "load_arena",
     "register_envs",
+    "repeated_reloads",
     "void_actions",
     "without_void",
 ]

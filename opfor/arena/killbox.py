@@ -35,6 +35,23 @@ def void_actions(obs: np.ndarray) -> np.ndarray:
     return void
 
 
+def repeated_reloads(actions: np.ndarray | int, previous: np.ndarray | int) -> np.ndarray:
+    """Where ``actions`` would reload right after the reload ``previous`` (the action before it).
+
+    The first reload refills the magazine and clears the shot count, so a second one changes
+    nothing the agent sees or a rule reads (``prev(action)`` is a reload either way) and costs 2:
+    void, as a dry fire is. A policy that prefers it once prefers it at every later decision (a
+    refined ``gpt2`` lost -2,000 in one such episode, docs/results.md). Agents redraw such a
+    choice from the other actions instead of renormalising beforehand, so an episode without one
+    plays the same actions and draws as without the check.
+    """
+    return (np.asarray(actions) == RELOAD) & (np.asarray(previous) == RELOAD)
+
+
+RELOAD_MASK = np.arange(len(ACTIONS)) == RELOAD
+"""The void mask :func:`without_void` takes to redraw a :func:`repeated_reloads` choice."""
+
+
 def without_void(probs: np.ndarray, void: np.ndarray) -> np.ndarray:
     """``probs`` (rows of action distributions) with the ``void`` actions' share given to the others.
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from opfor.arena import ACTIONS, void_actions, without_void
+from opfor.arena import ACTIONS, RELOAD_MASK, repeated_reloads, void_actions, without_void
 from opfor.policies.history import History
 from opfor.policies.networks import GPT2Base, KVCache
 from opfor.policies.run import Run
@@ -21,8 +21,11 @@ class PolicyAgent:
     The agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an empty
     magazine): its probability goes to the other actions, in proportion. A dry fire leaves the
     observation as it was, so a policy that prefers it once prefers it until the episode ends (a
-    refined ``gpt2`` lost -1,777 in one such episode); ``dry_fire=True`` acts on the policy's
-    distribution as it is.
+    refined ``gpt2`` lost -1,777 in one such episode). A reload right after a reload is void too
+    (:func:`opfor.arena.repeated_reloads`): such a choice is drawn again from the other actions.
+    :attr:`previous` is the action before this decision's (a
+    :class:`~opfor.refinement.shield.ShieldedAgent` sets it to the action the shield let through).
+    ``dry_fire=True`` acts on the policy's distribution as it is.
     """
 
     def __init__(self, run: Run, deterministic: bool = True, seed: int = 0, dry_fire: bool = False):
@@ -33,6 +36,7 @@ class PolicyAgent:
         self.skip_void = not dry_fire and int(self.policy.action_space.n) == len(ACTIONS)
         self.history = History(run.frames, self.policy.observation_space.shape[1])
         self._started = False
+        self.previous = -1
         self.last_action_probs = np.zeros(int(self.policy.action_space.n))
         self.last_value = 0.0
         # gpt2 carries its keys and values from decision to decision (exact: see GPT2Base.streaming).
@@ -42,6 +46,7 @@ class PolicyAgent:
     def reset(self) -> None:
         """Start an episode: the next observation is its first."""
         self._started = False
+        self.previous = -1
 
     def window(self, obs: np.ndarray) -> np.ndarray:
         """Take in this decision's observation and return the window the policy sees."""
@@ -62,8 +67,16 @@ class PolicyAgent:
         probs = torch.softmax(logits[0], -1).numpy().astype(np.float64)
         if self.skip_void:
             probs = without_void(probs, void_actions(obs))
+        action = self._choose(probs)
+        if self.skip_void and repeated_reloads(action, self.previous):
+            probs = without_void(probs, RELOAD_MASK)
+            action = self._choose(probs)
         self.last_action_probs = probs
         self.last_value = float(value[0])
+        self.previous = action
+        return action
+
+    def _choose(self, probs: np.ndarray) -> int:
         if self.deterministic:
             return int(np.argmax(probs))
         return int(self.rng.choice(len(probs), p=probs / probs.sum()))

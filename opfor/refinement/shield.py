@@ -202,7 +202,10 @@ class ShieldedAgent:
         """The agent's action, unless it would break a shielded rule."""
         proposed = self.agent.act(obs, percepts)
         preference = getattr(self.agent, "last_action_probs", None)
-        return self.shield.filter(int(proposed), percepts, preference)
+        taken = self.shield.filter(int(proposed), percepts, preference)
+        if hasattr(self.agent, "previous"):
+            self.agent.previous = taken
+        return taken
 
 
 class ShieldWrapper(gym.Wrapper):

@@ -407,18 +407,32 @@ class ShieldedActingPolicy(nn.Module):
             "history": torch.zeros(batch, self.history_length, 4 + self.n_percepts, dtype=torch.float64),
         }
 
+    def _void(self, obs: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+        """The void actions :class:`~opfor.policies.PolicyAgent` never takes, ``(B, actions)``: a dry
+        fire (:func:`opfor.arena.void_actions`) and a reload right after the reload the history's last
+        decision took (:func:`opfor.arena.repeated_reloads`)."""
+        from opfor.arena.killbox import ACTIONS, FIRE, RELOAD
+
+        index = torch.arange(int(self.policy.action_space.n))
+        if len(index) != len(ACTIONS):
+            return torch.zeros(obs.shape[0], len(index), dtype=torch.bool)
+        dry = (obs[:, -2] <= 0.0)[:, None] & (index == FIRE)
+        again = ((history[:, -1, 0] > 0) & (history[:, -1, 1] == RELOAD))[:, None] & (index == RELOAD)
+        return dry | again
+
     def forward(self, window, behavior_state, time_in_state, pending, history) -> tuple[Any, ...]:
         """action, probs, value, policy_action, overridden, and the next carried state."""
         percepts = self.percepts(window[:, -1])
         shadow, state, time, pend = self.machine(percepts, behavior_state, time_in_state, pending)
         logits, value = self.policy.logits_and_values(window)
         probs = torch.softmax(logits, dim=-1)
-        proposed = probs.argmax(dim=-1)
+        acted_on = torch.where(self._void(window[:, -1], history), torch.zeros_like(probs), probs)
+        proposed = acted_on.argmax(dim=-1)
         breaks = self.rules(history, percepts, shadow, state)
         shadow_i = shadow.long()
         bad = breaks.gather(1, proposed[:, None])[:, 0]
         shadow_ok = ~breaks.gather(1, shadow_i[:, None])[:, 0]
-        fallback = torch.where(breaks, torch.full_like(probs, -1.0), probs).argmax(dim=-1)
+        fallback = torch.where(breaks, torch.full_like(probs, -1.0), acted_on).argmax(dim=-1)
         possible = (~breaks).any(dim=1)
         alternative = torch.where(shadow_ok, shadow_i, torch.where(possible, fallback, shadow_i))
         action = torch.where(bad, alternative, proposed)

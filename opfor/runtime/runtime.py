@@ -50,7 +50,9 @@ class PolicyRuntime:
     :attr:`factored` says whether it is on, :attr:`full_frames` how many frames needed the whole
     graph (an observation not of the kill-box form in a window). As :class:`opfor.policies.PolicyAgent`
     does, an agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an
-    empty magazine) unless ``dry_fire=True``; :attr:`probs` is then the distribution acted on.
+    empty magazine; :func:`opfor.arena.repeated_reloads`: a reload right after its own last
+    action, a reload, drawn again from the other actions) unless ``dry_fire=True``; :attr:`probs`
+    is then the distribution acted on.
     """
 
     def __init__(
@@ -85,6 +87,7 @@ class PolicyRuntime:
         self._skip_void = not dry_fire and self.action_names == ACTIONS
         self.cached = bool(cached and meta.get("opfor.step"))
         self._active = np.zeros(max_agents, np.bool_)
+        self._previous = np.full(max_agents, -1, np.int64)
         self._free = list(range(max_agents - 1, -1, -1))
         self.probs = np.zeros((0, len(self.action_names)), np.float32)
         self.values = np.zeros(0, np.float32)
@@ -202,7 +205,7 @@ class PolicyRuntime:
             raise ValueError("an agent is listed twice in one act(); one decision per agent per call")
         actions = self._step(ids, obs) if self.cached else self._window(ids, obs)
         if self._skip_void:
-            from opfor.arena import void_actions, without_void
+            from opfor.arena import RELOAD_MASK, repeated_reloads, void_actions, without_void
 
             void = void_actions(obs)
             if void.any():
@@ -211,11 +214,23 @@ class PolicyRuntime:
                 self.probs[rows] = without_void(self.probs[rows], void[rows])
                 actions = np.array(actions)
                 actions[rows] = self.probs[rows].argmax(axis=1)
-        if rng is None:
-            return actions
+        if rng is not None:
+            actions = self._sample(self.probs, rng)
+        if self._skip_void:
+            again = np.flatnonzero(repeated_reloads(actions, self._previous[ids]))
+            if len(again):
+                self.probs = np.array(self.probs)
+                self.probs[again] = without_void(self.probs[again], RELOAD_MASK)
+                actions = np.array(actions)
+                redrawn = self.probs[again]
+                actions[again] = redrawn.argmax(axis=1) if rng is None else self._sample(redrawn, rng)
+        self._previous[ids] = actions
+        return actions
+
+    def _sample(self, probs: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         # Inverse-CDF sampling of each row's distribution, all rows at once.
-        cdf = np.cumsum(self.probs, axis=1)
-        u = rng.random(n) * cdf[:, -1]
+        cdf = np.cumsum(probs, axis=1)
+        u = rng.random(len(probs)) * cdf[:, -1]
         return np.minimum((cdf <= u[:, None]).sum(axis=1), len(self.action_names) - 1).astype(np.int64)
 
     def _window(self, ids: np.ndarray, obs: np.ndarray) -> np.ndarray:
@@ -269,6 +284,7 @@ class PolicyRuntime:
         return self._decide(out)
 
     def _clear(self, agent: int) -> None:
+        self._previous[agent] = -1
         if self._codes is not None:
             self._codes.reset(agent)
         elif self.cached:
