@@ -167,6 +167,15 @@ def cmd_info(args: argparse.Namespace) -> int:
     for name, n in info["actions"].items():
         t.add_row(name, f"{n:,}", _pct(n, total))
     console.print(t)
+    again = info["reloads_after_reload"]
+    console.print(
+        f"reloads right after a reload: {again:,}"
+        + (
+            " (a policy cloned from it redraws such a choice, as a void action)"
+            if not again
+            else " (authored: a policy cloned from it may reload twice in a row)"
+        )
+    )
     t = Table(title="labels")
     for col in ("label", "steps", "share", "episode starts", "actions taken"):
         t.add_column(col, justify="right" if col in ("steps", "share", "episode starts") else "left")

@@ -46,7 +46,7 @@ from numba import njit
 from torch.nn import functional as F
 
 from opfor.arena import ArenaConfig
-from opfor.data import Dataset, load_dataset
+from opfor.data import Dataset, load_dataset, reloads_after_reload
 from opfor.errors import OpforError
 from opfor.policies import (
     OpforPolicy,
@@ -531,6 +531,8 @@ def clone(
         writer.close()
 
     names = (dataset.label_names, dataset.action_names)
+    # A behavior that never reloads twice in a row makes the second reload void for its clones.
+    again = reloads_after_reload(dataset)
     test = accuracy_report(net, source, test_rows, cfg.eval_batch_size, *names)
     train = accuracy_report(net, source, train_sample, cfg.eval_batch_size, *names)
     metrics = {
@@ -551,6 +553,7 @@ def clone(
         "test_accuracy_by_label": test["by_label"],
         "test_accuracy_by_action": test["by_action"],
         "history": history,
+        "behavior_reloads_after_reload": again,
     }
     run = save_run(
         out,
@@ -568,6 +571,7 @@ def clone(
             },
             "seed": cfg.seed,
         },
+        void_repeated_reload=again == 0,
     )
     (out / CHECKPOINT).unlink(missing_ok=True)
     return run

@@ -166,6 +166,7 @@ def export_onnx(run: Run | str | Path, path: str | Path, shield=None) -> Path:
         "opfor.actions": json.dumps(list(ACTIONS)),
         "opfor.window": WINDOW_DOC,
         "opfor.policy": json.dumps(run.policy_config.to_dict()),
+        "opfor.void_repeated_reload": json.dumps(run.void_repeated_reload),
     }
     batch = torch.export.Dim("batch")
     if shield is None:
@@ -188,7 +189,9 @@ def export_onnx(run: Run | str | Path, path: str | Path, shield=None) -> Path:
         from opfor.refinement.shield_graph import ShieldedActingPolicy
 
         behavior, rules = shield
-        module = ShieldedActingPolicy(run.policy, behavior, rules, run.arena).eval()
+        module = ShieldedActingPolicy(
+            run.policy, behavior, rules, run.arena, void_repeated_reload=run.void_repeated_reload
+        ).eval()
         inputs = {"window": torch.zeros(2, frames, obs_dim), **module.initial_state(2)}
         outputs = [*SHIELD_OUTPUTS]
         meta |= shield_metadata(module, behavior, rules)

@@ -13,7 +13,15 @@ import pytest
 
 from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed
 from opfor.behavior import load_behavior
-from opfor.data import STEP_COLUMNS, dataset_info, export_minari, load_dataset, record_dataset, split_dataset
+from opfor.data import (
+    STEP_COLUMNS,
+    dataset_info,
+    export_minari,
+    load_dataset,
+    record_dataset,
+    reloads_after_reload,
+    split_dataset,
+)
 from opfor.errors import OpforError
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -193,6 +201,11 @@ def test_info_counts_and_coverage(reference):
     # killbox_fsm.yaml: 8 own edges plus from_any -> engage from each of the 5 other states.
     assert cov["declared"] == 13 and cov["seen_count"] + len(cov["never"]) == 13
     assert ("engage", "advance") in {(r["from"], r["to"]) for r in cov["seen"]}
+    # killbox_fsm.yaml reloads once, on entering advance, never right after a reload.
+    actions = ds.column("actions")
+    again = (actions[1:] == 6) & (actions[:-1] == 6) & inner
+    assert info["reloads_after_reload"] == reloads_after_reload(ds) == int(again.sum()) == 0
+    assert info["actions"]["reload"] > 0
     assert all(r["count"] > 0 for r in cov["seen"]) and all(r["count"] == 0 for r in cov["never"])
     assert json.loads(json.dumps(info)) == info
 

@@ -740,6 +740,8 @@ def test_refinement_does_not_collapse_a_good_clone(tiny, tmp_path):
     # The default warm-up is 8 rollouts of 2048; here 2 of 1024.
     cfg = quick(steps=6144, select="last", critic_warmup__steps=2048, eval__episodes=20)
     run = refine(tiny.good, tmp_path / "r", cfg, progress=False, lines=False)
+    # killbox_fsm.yaml never reloads twice in a row: its clone, and what is refined from it, void it.
+    assert load_run(tiny.good).void_repeated_reload and load_run(run.path).void_repeated_reload
     means = [p["summary"]["mean"] for p in run.metrics["evaluations"]]
     assert means[0] > 35, means  # a good clone to begin with (the FSM scores ~46 here)
     # SB3's stock PPO settings (lr 3e-4, 10 epochs of batch 64, clip 0.2, no KL stop, no warm-up)

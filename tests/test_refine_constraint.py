@@ -417,6 +417,18 @@ def habit(tmp_path_factory):
     return SimpleNamespace(root=root, behavior=behavior, clone=run.path)
 
 
+def test_a_clone_keeps_the_double_reload_its_behavior_authored(habit):
+    """The habit machine reloads on entering a turn, often right after a reload: its clone does not
+    treat a second reload as void, so an agent plays what the designer wrote."""
+    from opfor.data import load_dataset, reloads_after_reload
+    from opfor.policies import PolicyAgent
+
+    run = load_run(habit.clone)
+    again = reloads_after_reload(load_dataset(habit.root / "ds"))
+    assert again == run.metrics["behavior_reloads_after_reload"] > 1000
+    assert not run.void_repeated_reload and not PolicyAgent(run).skip_repeated_reload
+
+
 QUICK = {
     "envs": 4,
     "ppo.n_steps": 256,

@@ -324,17 +324,21 @@ def test_no_agent_fires_an_empty_magazine(exported, dataset, tmp_path):
 
 
 def test_no_agent_reloads_twice_in_a_row(exported, tmp_path):
-    """A policy made to prefer reloading everywhere, played through an episode: argmax and sampled,
-    the runtime and PolicyAgent never reload right after a reload (and take the same actions); with
-    dry_fire=True the argmax reloads at every decision, as the loop did."""
+    """A policy made to prefer reloading everywhere, cloned from a behavior that never reloads twice,
+    played through an episode: argmax and sampled, the runtime and PolicyAgent never reload right
+    after a reload (and take the same actions); with dry_fire=True, or from a behavior that does
+    reload twice, the argmax reloads at every decision, as the loop did."""
     import copy
 
     from opfor.arena import repeated_reloads
     from opfor.arena.killbox import RELOAD
 
     run = copy.deepcopy(exported["mlp"][0])
+    assert run.void_repeated_reload  # cloned from killbox_fsm.yaml, which never reloads twice in a row
     with torch.no_grad():
         run.policy.action_net.bias[RELOAD] += 8.0
+    authored = copy.deepcopy(run)
+    authored.void_repeated_reload = False  # as a clone of a behavior that does
     path = export_onnx(run, tmp_path / "reloader.onnx")
     pairs = repeated_reloads(np.array([RELOAD, RELOAD, 1]), np.array([RELOAD, 1, RELOAD]))
     assert pairs.tolist() == [True, False, False]
@@ -362,3 +366,7 @@ def test_no_agent_reloads_twice_in_a_row(exported, tmp_path):
     assert [plain.act([other], obs)[0] for _ in range(5)] == [RELOAD] * 5
     unguarded = PolicyAgent(run, dry_fire=True)
     assert [unguarded.act(obs[0]) for _ in range(5)] == [RELOAD] * 5
+    as_authored = PolicyRuntime(export_onnx(authored, tmp_path / "authored.onnx"), max_agents=1)
+    one = as_authored.add()
+    assert [as_authored.act([one], obs)[0] for _ in range(5)] == [RELOAD] * 5
+    assert [PolicyAgent(authored).act(obs[0]) for _ in range(5)] == [RELOAD] * 5

@@ -266,9 +266,10 @@ def test_in_training_a_proposal_the_shield_overrides_is_charged_to_the_constrain
 
 
 def test_the_shielded_export_skips_void_actions_as_the_python_agent(weak, tmp_path):
-    """A policy made to prefer reloading, and one made to prefer firing (so its magazine empties):
-    the exported graph never proposes a reload right after a reload or a dry fire, and chooses the
-    Python ShieldedAgent's action at every decision."""
+    """A policy made to prefer reloading, and one made to prefer firing (so its magazine empties),
+    cloned from a behavior that never reloads twice in a row: the exported graph never proposes a
+    reload right after a reload or a dry fire, and chooses the Python ShieldedAgent's action at
+    every decision."""
     import copy
 
     import numpy as np
@@ -282,6 +283,7 @@ def test_the_shielded_export_skips_void_actions_as_the_python_agent(weak, tmp_pa
     rules = shield_rules(behavior, ["reload-on-forward"])
     for preferred in (RELOAD, FIRE):
         run = copy.deepcopy(load_run(weak.run))
+        run.void_repeated_reload = True  # as a clone of a behavior that never reloads twice in a row
         with torch.no_grad():
             run.policy.action_net.bias[preferred] += 8.0
         path = export_onnx(run, tmp_path / f"prefers-{preferred}.onnx", shield=(behavior, rules))

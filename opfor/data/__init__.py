@@ -5,7 +5,7 @@
 indexed. The format is described in ``docs/datasets.md``.
 """
 
-from opfor.data.analysis import dataset_info, declared_transitions, split_dataset
+from opfor.data.analysis import dataset_info, declared_transitions, reloads_after_reload, split_dataset
 from opfor.data.minari_export import export_minari
 from opfor.data.record import SHARD_STEPS, ShardRecorder, record_dataset
 from opfor.data.store import COLUMNS, STEP_COLUMNS, Column, Dataset, EpisodeRef, Shard, load_dataset
@@ -24,5 +24,6 @@ __all__ = [
     "export_minari",
     "load_dataset",
     "record_dataset",
+    "reloads_after_reload",
     "split_dataset",
 ]

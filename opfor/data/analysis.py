@@ -172,6 +172,26 @@ def _demonstrations_info(ds: Dataset) -> dict[str, Any]:
     }
 
 
+def reloads_after_reload(ds: Dataset) -> int:
+    """How many of the behavior's choices are a reload right after a reload was taken, in its episode.
+
+    The arena treats such a reload as void (it changes nothing), and a policy cloned from a
+    behavior that never chooses one has it voided at play time (``void_repeated_reload`` in its
+    policy.json, docs/cloning.md); a behavior that does author one keeps it. In a DAgger round's
+    shards the action taken before is the one the round executed (its ``taken`` column).
+    """
+    if "reload" not in ds.action_names:
+        return 0
+    reload = ds.action_names.index("reload")
+    count = 0
+    for shard in ds.shards:
+        taken = getattr(shard, "taken", shard.actions)
+        chosen = np.asarray(shard.actions[1:]) == reload
+        after = (np.asarray(taken[:-1]) == reload) & (np.asarray(shard.step[1:]) > 0)
+        count += int(np.count_nonzero(chosen & after))
+    return count
+
+
 def dataset_info(ds: Dataset) -> dict[str, Any]:
     """Everything ``opfor dataset info`` shows, as a JSON-ready dict."""
     if ds.kind == DEMONSTRATIONS:
@@ -195,6 +215,7 @@ def dataset_info(ds: Dataset) -> dict[str, Any]:
         **_sizes(ds),
         "returns": return_stats(ds.episode_returns.tolist()),
         "actions": {name: int(n) for name, n in zip(ds.action_names, actions, strict=True)},
+        "reloads_after_reload": reloads_after_reload(ds),
         "labels": {
             name: {
                 "steps": int(label_action[i].sum()),

@@ -21,9 +21,10 @@ class PolicyAgent:
     The agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an empty
     magazine): its probability goes to the other actions, in proportion. A dry fire leaves the
     observation as it was, so a policy that prefers it once prefers it until the episode ends (a
-    refined ``gpt2`` lost -1,777 in one such episode). A reload right after a reload is void too
-    (:func:`opfor.arena.repeated_reloads`): such a choice is drawn again from the other actions.
-    :attr:`previous` is the action before this decision's (a
+    refined ``gpt2`` lost -1,777 in one such episode). When the run's behavior never reloads twice
+    in a row (:attr:`~opfor.policies.Run.void_repeated_reload`), a reload right after a reload is
+    void too (:func:`opfor.arena.repeated_reloads`): such a choice is drawn again from the other
+    actions. :attr:`previous` is the action before this decision's (a
     :class:`~opfor.refinement.shield.ShieldedAgent` sets it to the action the shield let through).
     ``dry_fire=True`` acts on the policy's distribution as it is.
     """
@@ -34,6 +35,7 @@ class PolicyAgent:
         self.deterministic = deterministic
         self.rng = np.random.default_rng(seed)
         self.skip_void = not dry_fire and int(self.policy.action_space.n) == len(ACTIONS)
+        self.skip_repeated_reload = self.skip_void and run.void_repeated_reload
         self.history = History(run.frames, self.policy.observation_space.shape[1])
         self._started = False
         self.previous = -1
@@ -68,7 +70,7 @@ class PolicyAgent:
         if self.skip_void:
             probs = without_void(probs, void_actions(obs))
         action = self._choose(probs)
-        if self.skip_void and repeated_reloads(action, self.previous):
+        if self.skip_repeated_reload and repeated_reloads(action, self.previous):
             probs = without_void(probs, RELOAD_MASK)
             action = self._choose(probs)
         self.last_action_probs = probs

@@ -53,6 +53,10 @@ class Run:
     arena: ArenaConfig
     policy: OpforPolicy
     info: dict[str, Any]
+    void_repeated_reload: bool = False
+    """The behavior it was cloned from never reloads right after a reload, so an agent redraws
+    such a choice as void (:func:`opfor.arena.repeated_reloads`); False for a behavior that does,
+    and for runs made before opfor recorded it."""
 
     @property
     def policy_config(self) -> PolicyConfig:
@@ -195,12 +199,14 @@ def save_run(
     metrics: dict[str, Any],
     provenance: dict[str, Any] | None = None,
     model=None,
+    void_repeated_reload: bool = False,
 ) -> Run:
     """Write a complete run dir at ``out`` (created if needed); every file goes through tmp + rename.
 
     ``model`` is the SB3 PPO model to save as ``policy.zip`` (refinement passes its own, with its
     hyperparameters); without it a PPO model with default hyperparameters is built around
-    ``policy``. ``run.json`` is written last: a dir with a run.json is complete.
+    ``policy``. ``void_repeated_reload`` goes into policy.json (:attr:`Run.void_repeated_reload`).
+    ``run.json`` is written last: a dir with a run.json is complete.
     """
     from safetensors.torch import save_file
     from stable_baselines3 import PPO
@@ -225,6 +231,7 @@ def save_run(
             "actions": list(ACTIONS),
             "window": {"shape": [cfg.frames, obs_dim], "rule": WINDOW_DOC},
             "arena": to_plain(arena),
+            "void_repeated_reload": void_repeated_reload,
         },
     )
 
@@ -293,5 +300,11 @@ def load_run(path: str | Path) -> Run:
     policy.set_training_mode(False)
     metrics = _read_json(path / "metrics.json", "metrics") if (path / "metrics.json").exists() else {}
     return Run(
-        path=path, config=info.get("config", {}), metrics=metrics, arena=arena, policy=policy, info=info
+        path=path,
+        config=info.get("config", {}),
+        metrics=metrics,
+        arena=arena,
+        policy=policy,
+        info=info,
+        void_repeated_reload=bool(desc.get("void_repeated_reload", False)),
     )

@@ -121,10 +121,16 @@ def percent(x: float | None) -> str:
 
 
 def policy_agent(
-    policy: OpforPolicy, arena: ArenaConfig, path: Path, deterministic: bool = True, seed: int = 0
+    policy: OpforPolicy,
+    arena: ArenaConfig,
+    path: Path,
+    deterministic: bool = True,
+    seed: int = 0,
+    *,
+    void_repeated_reload: bool = False,
 ) -> PolicyAgent:
     """A :class:`PolicyAgent` over a live (training) policy, through the one history rule."""
-    run = Run(path=path, config={}, metrics={}, arena=arena, policy=policy, info={})
+    run = Run(path, {}, {}, arena, policy, {}, void_repeated_reload=void_repeated_reload)
     return PolicyAgent(run, deterministic=deterministic, seed=seed)
 
 
@@ -141,8 +147,11 @@ class Evaluator:
         deterministic: bool = True,
         shield: list | None = None,
         both_modes: bool = False,
+        *,
+        void_repeated_reload: bool = False,
     ):
         self.arena, self.episodes, self.seed = arena, episodes, seed
+        self.void_repeated_reload = void_repeated_reload
         self.behavior, self.rules = behavior, rules or []
         self.deterministic = deterministic
         self.shield = shield or []
@@ -168,7 +177,9 @@ class Evaluator:
         was_training = policy.training
         policy.set_training_mode(False)
         # Sampled actions draw from a generator seeded by the evaluation seed: same seeds, same episodes.
-        agent = policy_agent(policy, self.arena, path, deterministic, self.seed)
+        agent = policy_agent(
+            policy, self.arena, path, deterministic, self.seed, void_repeated_reload=self.void_repeated_reload
+        )
         if self.shield:
             from opfor.refinement.shield import ShieldedAgent
 
@@ -216,6 +227,8 @@ def final_tests(
     rules: list,
     e: EvalConfig,
     shield: list | None = None,
+    *,
+    void_repeated_reload: bool = False,
 ) -> dict[bool, dict[str, Any]]:
     """The chosen policy's test on ``e.final_episodes`` of ``e.final_seed``, keyed by ``deterministic``.
 
@@ -224,7 +237,16 @@ def final_tests(
     """
     tests = {}
     for deterministic in (e.deterministic, not e.deterministic):
-        test_eval = Evaluator(arena, e.final_episodes, e.final_seed, behavior, rules, deterministic, shield)
+        test_eval = Evaluator(
+            arena,
+            e.final_episodes,
+            e.final_seed,
+            behavior,
+            rules,
+            deterministic,
+            shield,
+            void_repeated_reload=void_repeated_reload,
+        )
         summary, verdicts = test_eval(policy, path)
         tests[deterministic] = {
             "episodes": e.final_episodes,

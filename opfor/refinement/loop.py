@@ -132,6 +132,7 @@ class Refinement:
             e.deterministic,
             plan.shield,
             e.both_modes,
+            void_repeated_reload=plan.void_repeated_reload,
         )
         self.next_eval = 0 if not self.points else (self.points[-1].steps // e.every + 1) * e.every
         self.next_checkpoint = (start // cfg.checkpoint_interval + 1) * cfg.checkpoint_interval
@@ -239,7 +240,14 @@ class Refinement:
         self.checkpoints.load_weights(model.policy, selection.point)
         model.policy.set_training_mode(False)
         tests = final_tests(
-            model.policy, self.out, plan.arena, plan.behavior, plan.rules, cfg.eval, plan.shield
+            model.policy,
+            self.out,
+            plan.arena,
+            plan.behavior,
+            plan.rules,
+            cfg.eval,
+            plan.shield,
+            void_repeated_reload=plan.void_repeated_reload,
         )
         test = tests[cfg.eval.deterministic]
         reference = None
@@ -287,6 +295,7 @@ class Refinement:
                 "seed": cfg.seed,
             },
             model=model,
+            void_repeated_reload=plan.void_repeated_reload,
         )
         self.checkpoints.remove()
         return run

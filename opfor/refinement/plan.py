@@ -36,6 +36,11 @@ class Plan:
     shield: list = field(default_factory=list)  # the rules the shield enforces
     notes: list[str] = field(default_factory=list)  # printed once before training
 
+    @property
+    def void_repeated_reload(self) -> bool:
+        """Whether agents of this refinement redraw a reload right after a reload: the source's."""
+        return self.source is not None and self.source.void_repeated_reload
+
 
 def resolve_source(
     source: str | Path | Run | None, state: dict[str, Any] | None, cfg: RefineConfig

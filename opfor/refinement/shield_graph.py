@@ -389,9 +389,18 @@ def _shift(ctx: dict[str, torch.Tensor], x: torch.Tensor, k: int, fill: float) -
 class ShieldedActingPolicy(nn.Module):
     """Policy, behavior and shield in one graph (see the module docstring for what is carried)."""
 
-    def __init__(self, policy, behavior: Behavior, rules: list, arena: ArenaConfig):
+    def __init__(
+        self,
+        policy,
+        behavior: Behavior,
+        rules: list,
+        arena: ArenaConfig,
+        *,
+        void_repeated_reload: bool = False,
+    ):
         super().__init__()
         self.policy = policy
+        self.void_repeated_reload = void_repeated_reload
         self.percepts = Percepts(arena)
         self.machine = StateMachineStep(behavior)
         self.rules = RuleCheck(rules, behavior, int(policy.action_space.n))
@@ -409,14 +418,16 @@ class ShieldedActingPolicy(nn.Module):
 
     def _void(self, obs: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
         """The void actions :class:`~opfor.policies.PolicyAgent` never takes, ``(B, actions)``: a dry
-        fire (:func:`opfor.arena.void_actions`) and a reload right after the reload the history's last
-        decision took (:func:`opfor.arena.repeated_reloads`)."""
+        fire (:func:`opfor.arena.void_actions`) and, where the run voids it, a reload right after the
+        reload the history's last decision took (:func:`opfor.arena.repeated_reloads`)."""
         from opfor.arena.killbox import ACTIONS, FIRE, RELOAD
 
         index = torch.arange(int(self.policy.action_space.n))
         if len(index) != len(ACTIONS):
             return torch.zeros(obs.shape[0], len(index), dtype=torch.bool)
         dry = (obs[:, -2] <= 0.0)[:, None] & (index == FIRE)
+        if not self.void_repeated_reload:
+            return dry
         again = ((history[:, -1, 0] > 0) & (history[:, -1, 1] == RELOAD))[:, None] & (index == RELOAD)
         return dry | again
 

@@ -50,8 +50,9 @@ class PolicyRuntime:
     :attr:`factored` says whether it is on, :attr:`full_frames` how many frames needed the whole
     graph (an observation not of the kill-box form in a window). As :class:`opfor.policies.PolicyAgent`
     does, an agent never chooses a void action (:func:`opfor.arena.void_actions`: firing with an
-    empty magazine; :func:`opfor.arena.repeated_reloads`: a reload right after its own last
-    action, a reload, drawn again from the other actions) unless ``dry_fire=True``; :attr:`probs`
+    empty magazine; and where the file's ``opfor.void_repeated_reload`` is ``true``,
+    :func:`opfor.arena.repeated_reloads`: a reload right after its own last action, a reload, drawn
+    again from the other actions) unless ``dry_fire=True``; :attr:`probs`
     is then the distribution acted on.
     """
 
@@ -85,6 +86,7 @@ class PolicyRuntime:
         from opfor.arena import ACTIONS
 
         self._skip_void = not dry_fire and self.action_names == ACTIONS
+        self._skip_repeated_reload = self._skip_void and meta.get("opfor.void_repeated_reload") == "true"
         self.cached = bool(cached and meta.get("opfor.step"))
         self._active = np.zeros(max_agents, np.bool_)
         self._previous = np.full(max_agents, -1, np.int64)
@@ -216,7 +218,7 @@ class PolicyRuntime:
                 actions[rows] = self.probs[rows].argmax(axis=1)
         if rng is not None:
             actions = self._sample(self.probs, rng)
-        if self._skip_void:
+        if self._skip_repeated_reload:
             again = np.flatnonzero(repeated_reloads(actions, self._previous[ids]))
             if len(again):
                 self.probs = np.array(self.probs)
