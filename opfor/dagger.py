@@ -278,8 +278,11 @@ def collect_round(
     charged = [names.index(name) for name in cost_rules] if cost_rules else list(range(len(names)))
     charged_breaks = []
     owed, resync = labels in ("owed", "resync"), labels == "resync"
+    # The round plays the policy's own second reloads: the behavior's label there is the correction
+    # DAgger is for, where the play-time check (Run.void_repeated_reload) would only hide the mistake.
+    own_choices = dataclasses.replace(policy_run, void_repeated_reload=False)
     agents = {
-        mode: PolicyAgent(policy_run, deterministic=mode == "argmax", seed=seed)
+        mode: PolicyAgent(own_choices, deterministic=mode == "argmax", seed=seed)
         for mode in ("argmax", "sampled")
     }
     modes = ["argmax", "sampled"] if actions == "both" else [actions]
