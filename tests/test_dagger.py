@@ -7,6 +7,7 @@ away and backs off: the one-observation ``mlp`` clone leaves the recorded states
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -59,10 +60,11 @@ def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(spars
     run = load_run(sparse.clone)
     data = collect_round(run, behavior, ARENA, 3, 77, 0.0, before.num_episodes, actions="argmax")
 
-    # The same policy on the same seeds, driven by the evaluation loop: the very same steps.
+    # The same policy on the same seeds, driven by the evaluation loop: the very same steps (a round
+    # plays the policy's own choices, a second reload included, so the agent does too).
     visited, executed = [], []
     rollout(
-        PolicyAgent(run, deterministic=True),
+        PolicyAgent(dataclasses.replace(run, void_repeated_reload=False), deterministic=True),
         ARENA,
         3,
         77,
@@ -229,7 +231,7 @@ def _labelled_rounds(sparse, episodes: int, *labels: str):
         for kind in labels
     }
     executed: list[int] = []
-    agent = PolicyAgent(run, deterministic=True)
+    agent = PolicyAgent(dataclasses.replace(run, void_repeated_reload=False), deterministic=True)
     rollout(agent, ARENA, episodes, 77, on_step=lambda e, o, a, r: executed.append(a))
     first, *others = rounds.values()
     for other in others:  # the labels do not steer the policy
