@@ -24,6 +24,7 @@ from opfor.behavior import Behavior, load_behavior
 from opfor.evaluate import BehaviorAgent, rollout, summarize
 from opfor.policies import OpforPolicy, PolicyAgent, Run
 from opfor.refinement.config import EvalConfig
+from opfor.retention.rules import percent
 
 EVALUATIONS = "evaluations.csv"
 
@@ -113,11 +114,6 @@ class EvalPoint:
             checkpoint=data.get("checkpoint"),
             constraint=dict(data.get("constraint") or {}),
         )
-
-
-def percent(x: float | None) -> str:
-    """A rate as ``97.8%`` (``n/a`` when it was never measured)."""
-    return "n/a" if x is None else f"{100 * x:.1f}%"
 
 
 def policy_agent(

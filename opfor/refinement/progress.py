@@ -6,7 +6,8 @@ import time
 
 from rich.console import Console
 
-from opfor.refinement.evaluation import EvalPoint, percent
+from opfor.refinement.evaluation import EvalPoint
+from opfor.retention.rules import percent
 
 
 def eval_line(point: EvalPoint) -> str:

@@ -35,7 +35,7 @@ from opfor.retention.check import (
     resolve_arena,
 )
 from opfor.retention.measures import Fingerprint, fingerprint, js_divergence
-from opfor.retention.rules import Rule, RuleResult, apply_thresholds, format_rate, load_rules
+from opfor.retention.rules import Rule, RuleResult, apply_thresholds, format_rate, load_rules, percent
 from opfor.typedconfig import to_plain
 
 REPORT_FORMAT = "opfor.retention"
@@ -187,10 +187,6 @@ def build_report(
 Block = tuple  # ("h1"|"h2"|"h3"|"p"|"li", text) | ("table", header, rows) | ("plot", key) | ("code", text)
 
 
-def _pct(x: float | None) -> str:
-    return "n/a" if x is None else f"{x:.1%}"
-
-
 def _rule_cell(rr: RuleResult) -> str:
     mark = "PASS" if rr.passed else "FAIL"
     if rr.rate is None:
@@ -240,7 +236,7 @@ def report_blocks(report: Report) -> list[Block]:
                 [
                     f"`{rule.name}`",
                     "episode" if rule.kind == "episode" else "decision",
-                    _pct(rule.threshold),
+                    percent(rule.threshold),
                     *(_rule_cell(r.rule(rule.name)) for r in results),
                 ]
                 for rule in report.rules
@@ -281,7 +277,7 @@ def report_blocks(report: Report) -> list[Block]:
         (
             "p",
             "Overall: "
-            + ", ".join(f"{s.source.name} **{_pct(s.agreement.overall)}**" for s in subjects)
+            + ", ".join(f"{s.source.name} **{percent(s.agreement.overall)}**" for s in subjects)
             + ".",
         )
     )
@@ -292,9 +288,9 @@ def report_blocks(report: Report) -> list[Block]:
     ]
     rows = []
     for i, label in enumerate(ref.trace.label_names):
-        occ = [_pct(r.label_occupancy[label]) for r in results]
+        occ = [percent(r.label_occupancy[label]) for r in results]
         agree = [
-            f"{_pct(s.agreement.per_label[i].agreement)} of {s.agreement.per_label[i].decisions}"
+            f"{percent(s.agreement.per_label[i].agreement)} of {s.agreement.per_label[i].decisions}"
             for s in subjects
         ]
         rows.append([f"`{label}`", *occ, *agree])
@@ -334,7 +330,7 @@ def report_blocks(report: Report) -> list[Block]:
                 (
                     "table",
                     ["transition", f"rate: {ref.source.name}", f"rate: {s.source.name}"],
-                    [[f"{actions[a]} → {actions[b]}", _pct(r), _pct(x)] for a, b, r, x in fp.largest],
+                    [[f"{actions[a]} → {actions[b]}", percent(r), percent(x)] for a, b, r, x in fp.largest],
                 )
             )
     blocks.append(("plot", "transitions"))

@@ -178,6 +178,11 @@ def _span(node: Node) -> tuple[int, int]:
     return past, future
 
 
+def percent(rate: float | None) -> str:
+    """A rate as ``97.8%`` (``n/a`` when it was never measured)."""
+    return "n/a" if rate is None else f"{rate:.1%}"
+
+
 def format_rate(rate: float | None, threshold: float) -> str:
     """A rate as a percentage, with as many decimals as it takes not to print a failing rate
     as its threshold (0.9496 against 0.95 is "94.96%", not "95.0%")."""
