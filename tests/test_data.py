@@ -210,6 +210,24 @@ def test_info_counts_and_coverage(reference):
     assert json.loads(json.dumps(info)) == info
 
 
+def test_reloads_after_reload_counts_the_behaviors_own_episodes_only():
+    """Two reloads in a row within an episode count; across an episode's start they do not, nor in a
+    DAgger round's shards (the behavior's labels on a policy's trajectory)."""
+    from types import SimpleNamespace
+
+    names = ("noop", "forward", "backward", "turn_left", "turn_right", "fire", "reload")
+
+    def shard(actions, steps):
+        return SimpleNamespace(actions=np.array(actions), step=np.array(steps))
+
+    ds = SimpleNamespace(
+        action_names=names,
+        shards=[shard([6, 6, 1, 6, 6, 6], [0, 1, 2, 3, 0, 1]), shard([6, 6, 6], [0, 1, 2])],
+        meta={"shards": [{}, {"dagger_round": 1}]},
+    )
+    assert reloads_after_reload(ds) == 2  # steps 1 and 5 of the first shard; step 4 starts an episode
+
+
 def test_split_is_stored_and_deterministic(reference, tmp_path):
     out = tmp_path / "ds"
     shutil.copytree(reference, out)

@@ -173,22 +173,24 @@ def _demonstrations_info(ds: Dataset) -> dict[str, Any]:
 
 
 def reloads_after_reload(ds: Dataset) -> int:
-    """How many of the behavior's choices are a reload right after a reload was taken, in its episode.
+    """How often the recorded behavior chose a reload right after its own reload, in one episode.
 
     The arena treats such a reload as void (it changes nothing), and a policy cloned from a
     behavior that never chooses one has it voided at play time (``void_repeated_reload`` in its
-    policy.json, docs/cloning.md); a behavior that does author one keeps it. In a DAgger round's
-    shards the action taken before is the one the round executed (its ``taken`` column).
+    policy.json, docs/cloning.md); a behavior that does author one keeps it. Only the behavior's
+    own episodes count: a DAgger round's shards hold its labels on a policy's trajectory, where
+    the action before was the policy's.
     """
     if "reload" not in ds.action_names:
         return 0
     reload = ds.action_names.index("reload")
     count = 0
-    for shard in ds.shards:
-        taken = getattr(shard, "taken", shard.actions)
-        chosen = np.asarray(shard.actions[1:]) == reload
-        after = (np.asarray(taken[:-1]) == reload) & (np.asarray(shard.step[1:]) > 0)
-        count += int(np.count_nonzero(chosen & after))
+    for shard, entry in zip(ds.shards, ds.meta["shards"], strict=True):
+        if entry.get("dagger_round"):
+            continue
+        actions = np.asarray(shard.actions)
+        again = (actions[1:] == reload) & (actions[:-1] == reload) & (np.asarray(shard.step[1:]) > 0)
+        count += int(np.count_nonzero(again))
     return count
 
 
