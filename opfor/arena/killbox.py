@@ -20,6 +20,8 @@ from opfor.arena.raycast import box_walls, first_hit, ray_offsets, sense
 
 ACTIONS: tuple[str, ...] = ("noop", "forward", "backward", "turn_left", "turn_right", "fire", "reload")
 NOOP, FORWARD, BACKWARD, TURN_LEFT, TURN_RIGHT, FIRE, RELOAD = range(len(ACTIONS))
+MAGAZINE = -2
+"""The observation's slot for the rounds left, as a fraction of ``weapon.magazine`` (0: empty)."""
 
 
 def void_actions(obs: np.ndarray) -> np.ndarray:
@@ -31,7 +33,7 @@ def void_actions(obs: np.ndarray) -> np.ndarray:
     an empty magazine (the machine reloads first), so a clone has never seen the state.
     """
     void = np.zeros((*obs.shape[:-1], len(ACTIONS)), dtype=bool)
-    void[..., FIRE] = obs[..., -2] <= 0.0
+    void[..., FIRE] = obs[..., MAGAZINE] <= 0.0
     return void
 
 
@@ -428,7 +430,7 @@ class KillBoxEnv(gym.Env):
             self._walls,
             obs,
         )
-        obs[-2] = self.ammo / c.weapon.magazine
+        obs[MAGAZINE] = self.ammo / c.weapon.magazine
         obs[-1] = 1.0 if self.shots_since_reload else 0.0
         return obs.copy()
 

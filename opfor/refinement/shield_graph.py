@@ -420,12 +420,12 @@ class ShieldedActingPolicy(nn.Module):
         """The void actions :class:`~opfor.policies.PolicyAgent` never takes, ``(B, actions)``: a dry
         fire (:func:`opfor.arena.void_actions`) and, where the run voids it, a reload right after the
         reload the history's last decision took (:func:`opfor.arena.repeated_reloads`)."""
-        from opfor.arena.killbox import ACTIONS, FIRE, RELOAD
+        from opfor.arena.killbox import ACTIONS, FIRE, MAGAZINE, RELOAD
 
         index = torch.arange(int(self.policy.action_space.n))
         if len(index) != len(ACTIONS):
             return torch.zeros(obs.shape[0], len(index), dtype=torch.bool)
-        dry = (obs[:, -2] <= 0.0)[:, None] & (index == FIRE)
+        dry = (obs[:, MAGAZINE] <= 0.0)[:, None] & (index == FIRE)
         if not self.void_repeated_reload:
             return dry
         again = ((history[:, -1, 0] > 0) & (history[:, -1, 1] == RELOAD))[:, None] & (index == RELOAD)
