@@ -24,7 +24,7 @@ COMMAND_MODULES: dict[str, tuple[str, ...]] = {
     "opfor.cli_authoring": ("validate", "run", "show"),
     "opfor.cli_data": ("record", "dataset"),
     "opfor.cli_policies": ("clone", "eval", "export"),
-    "opfor.refinement.cli": ("refine",),
+    "opfor.refinement.cli": ("refine", "average"),
     "opfor.cli_retention": ("retention",),
     "opfor.cli_inspect": ("inspect",),
     "opfor.cli_experiments": ("sweep", "compare"),

@@ -13,9 +13,11 @@ One module per idea:
 - :mod:`~opfor.refinement.checkpoints`: resumable checkpoints and what resuming requires;
 - :mod:`~opfor.refinement.config`: :class:`RefineConfig` and its YAML loader;
 - :mod:`~opfor.refinement.progress`: the progress bar and evaluation lines;
-- :mod:`~opfor.refinement.cli`: the ``opfor refine`` command.
+- :mod:`~opfor.refinement.average`: :func:`average_runs`, one policy from several refinements of one start;
+- :mod:`~opfor.refinement.cli`: the ``opfor refine`` and ``opfor average`` commands.
 """
 
+from opfor.refinement.average import average_runs
 from opfor.refinement.checkpoints import resume_config
 from opfor.refinement.config import (
     BCConfig,
@@ -41,6 +43,7 @@ __all__ = [
     "RefineConfig",
     "RetainConfig",
     "Selection",
+    "average_runs",
     "check_config",
     "choose",
     "load_refine_config",

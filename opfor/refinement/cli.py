@@ -113,7 +113,7 @@ def _field(key: str) -> tuple[Any, dataclasses.Field]:
 
 
 def add_commands(sub: argparse._SubParsersAction) -> None:
-    """Register ``opfor refine``."""
+    """Register ``opfor refine`` and ``opfor average``."""
     p = sub.add_parser(
         "refine",
         help="refine a cloned policy with PPO (or train one from scratch); write a run dir",
@@ -155,6 +155,20 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
             metavar = METAVARS.get(flag) or {int: "N", float: "X", str: "TEXT"}[tp]
             p.add_argument(flag, dest=key, type=tp, default=None, metavar=metavar, help=doc)
     p.set_defaults(func=cmd_refine)
+
+    p = sub.add_parser(
+        "average",
+        help="average the weights of runs refined from one start into one run dir (a model soup)",
+        description=(
+            "The uniform average of the RUNs' weights, written as a run dir that every command "
+            "reading a run accepts. Average runs refined from one start (the same clone or refined "
+            "run, small PPO steps): their weights line up, and the average is often better than "
+            "each. Runs of different networks, arenas or behavior checks are refused."
+        ),
+    )
+    p.add_argument("runs", metavar="RUN", nargs="+", help="two or more run dirs to average")
+    p.add_argument("--out", required=True, metavar="DIR", help="the averaged run dir to write")
+    p.set_defaults(func=cmd_average)
 
 
 def config_from_args(args: argparse.Namespace):
@@ -210,6 +224,16 @@ def cmd_refine(args: argparse.Namespace) -> int:
         print_summary(m, str(run.path))
     gated = bool(m["selection"]["requirements"])
     return EXIT_GATE_FAILED if gated and not m["selection"]["gate_passed"] else 0
+
+
+def cmd_average(args: argparse.Namespace) -> int:
+    """Average the runs' weights into --out and say how to test the result."""
+    from opfor.refinement.average import average_runs
+
+    run = average_runs(args.runs, args.out)
+    print(f"{run.path}: the average of {len(args.runs)} {run.policy_config.kind} runs")
+    print(f"test it: opfor retention {run.path} --behavior BEHAVIOR --episodes 50 --seed 0")
+    return 0
 
 
 def print_summary(m: dict[str, Any], path: str) -> None:
