@@ -110,7 +110,10 @@ def main() -> None:
             else:
                 torch.manual_seed(0)
                 net = build_policy(policy, env.observation_space, env.action_space)
-                run = save_run(Path(tmp) / kind, net, ArenaConfig(), config={}, metrics={})
+                # As a clone of the reference machine ships: the runtime redraws a second reload.
+                run = save_run(
+                    Path(tmp) / kind, net, ArenaConfig(), config={}, metrics={}, void_repeated_reload=True
+                )
             path = export_onnx(run, Path(tmp) / f"{kind}.onnx")
             name = kind.replace("-", "")
             for n in counts:
