@@ -21,7 +21,11 @@ FSM = Path(__file__).resolve().parents[1] / "behaviors" / "killbox_fsm.yaml"
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Two small mlp clones of one recording (seeds 0 and 1) and an mlp-fs one."""
+    """Two small mlp clones of one recording (seeds 0 and 1) and an mlp-fs one.
+
+    Clones from fresh weights are what the docs say not to average; the tests here check the
+    arithmetic and the guards, which do not depend on where the weights came from.
+    """
     from opfor.clone import CloneConfig, clone
     from opfor.data import load_dataset, record_dataset
     from opfor.policies import PolicyConfig
@@ -82,33 +86,60 @@ def test_cli_averages_and_the_result_plays(runs, tmp_path, capsys):
     assert load_run(out).arena.name == TINY_ENEMIES.name
 
 
+def _edited_copy(run: Path, to: Path, file: str, edit) -> Path:
+    """A copy of ``run`` (through average_runs, so a complete run) with one JSON file edited."""
+    average_runs([run, run], to)
+    data = json.loads((to / file).read_text())
+    edit(data)
+    (to / file).write_text(json.dumps(data))
+    return to
+
+
+def test_one_recording_named_by_other_paths_is_kept(runs, tmp_path):
+    def rename(info):
+        info["dataset"]["path"] = "elsewhere/ds"
+
+    renamed = _edited_copy(runs.b, tmp_path / "renamed", "run.json", rename)
+    avg = average_runs([runs.a, renamed], tmp_path / "avg")
+    assert avg.info["dataset"]["sha256"] == runs.dataset.sha256
+
+
 @pytest.mark.parametrize(
     "case, message",
     [
         ("one", "give at least two runs"),
         ("kinds", "a different network"),
+        ("arena", "a different arena"),
+        ("void", "void_repeated_reload is"),
+        ("recording", "cloned from another recording"),
         ("exists", "already a run directory"),
         ("into-a-source", "already a run directory"),
-        ("void", "void_repeated_reload is"),
+        ("a-file", "exists and is not a directory"),
+        ("not-empty", "exists and is not empty"),
     ],
 )
 def test_mismatches_are_refused(runs, tmp_path, capsys, case, message):
     sources, out = [runs.a, runs.b], tmp_path / "avg"
+    edits = {
+        "arena": ("policy.json", lambda d: d["arena"].update(size=d["arena"]["size"] + 1.0)),
+        "void": ("policy.json", lambda d: d.update(void_repeated_reload=not d["void_repeated_reload"])),
+        "recording": ("run.json", lambda d: d["dataset"].update(sha256="0" * 64)),
+    }
     if case == "one":
         sources = [runs.a]
     elif case == "kinds":
         sources = [runs.a, runs.fs]
+    elif case in edits:
+        sources = [runs.a, _edited_copy(runs.b, tmp_path / "edited", *edits[case])]
     elif case == "exists":
         average_runs([runs.a, runs.b], out)
     elif case == "into-a-source":
         out = runs.b
-    elif case == "void":
-        flipped = tmp_path / "flipped"
-        average_runs([runs.b, runs.b], flipped)
-        desc = json.loads((flipped / "policy.json").read_text())
-        desc["void_repeated_reload"] = not desc["void_repeated_reload"]
-        (flipped / "policy.json").write_text(json.dumps(desc))
-        sources = [runs.a, flipped]
+    elif case == "a-file":
+        out.write_text("not a directory")
+    elif case == "not-empty":
+        out.mkdir()
+        (out / "notes.txt").write_text("someone's files")
     with pytest.raises(OpforError, match=message):
         average_runs(sources, out)
     assert main(["average", *map(str, sources), "--out", str(out)]) == 1

@@ -27,18 +27,21 @@ from opfor.policies.run import Run, arena_differences, load_run, save_run
 
 
 def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
-    """Write the run at ``out`` whose weights are the uniform average of ``sources``' weights."""
+    """Write the run at ``out`` whose weights are the uniform average of ``sources``' weights.
+
+    A run listed twice counts twice (weight 2 / len(sources)).
+    """
     out = Path(out)
     if len(sources) < 2:
         raise OpforError(
             "give at least two runs to average", hint="opfor average RUN RUN [RUN ...] --out DIR"
         )
-    if (out / "run.json").exists():
-        raise OpforError(f"{out}: already a run directory", hint="choose another --out, or remove it first")
+    _check_out(out)
     runs = [load_run(s) for s in sources]
     first = runs[0]
     for run in runs[1:]:
         _check_same(first, run)
+    dataset = _common_dataset(runs)
 
     states = [run.policy.state_dict() for run in runs]
     averaged = {}
@@ -47,14 +50,16 @@ def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
             # float64 sums, so the average does not depend on the order of the runs beyond rounding.
             total = sum(state[key].double() for state in states)
             averaged[key] = (total / len(states)).to(value.dtype)
-        elif all(torch.equal(state[key], value) for state in states):
-            averaged[key] = value
-        else:
-            raise OpforError(f"{runs[1].path}: its {key} differs from {first.path}'s and cannot be averaged")
+            continue
+        other = next(
+            (run for run, state in zip(runs, states, strict=True) if not torch.equal(state[key], value)), None
+        )
+        if other is not None:
+            raise OpforError(f"{other.path}: its {key} differs from {first.path}'s and cannot be averaged")
+        averaged[key] = value
     first.policy.load_state_dict(averaged)
 
     paths = [str(run.path) for run in runs]
-    datasets = [run.info.get("dataset") for run in runs]
     metrics = {
         "made_by": "opfor average",
         "policy": first.policy_config.kind,
@@ -73,10 +78,36 @@ def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
             "sources": [
                 {"path": p, "made_by": run.info.get("made_by")} for p, run in zip(paths, runs, strict=True)
             ],
-            "dataset": datasets[0] if all(d == datasets[0] for d in datasets) else None,
+            "dataset": dataset,
         },
         void_repeated_reload=first.void_repeated_reload,
     )
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an ``--out`` that is a file, a run, or a directory holding anything else."""
+    if out.exists() and not out.is_dir():
+        raise OpforError(f"{out}: exists and is not a directory", hint="choose another --out")
+    if (out / "run.json").exists():
+        raise OpforError(f"{out}: already a run directory", hint="choose another --out, or remove it first")
+    if out.is_dir() and any(out.iterdir()):
+        raise OpforError(f"{out}: exists and is not empty", hint="choose a new or empty directory for --out")
+
+
+def _common_dataset(runs: list[Run]) -> dict | None:
+    """The recording the runs were cloned from (refine's shield and BC loss read it), or None."""
+    named = [run for run in runs if (run.info.get("dataset") or {}).get("sha256")]
+    if not named:
+        return None
+    first = named[0].info["dataset"]
+    for run in named[1:]:
+        if run.info["dataset"]["sha256"] != first["sha256"]:
+            raise OpforError(
+                f"{run.path}: cloned from another recording than {named[0].path} "
+                f"({run.info['dataset'].get('path')} vs {first.get('path')})",
+                hint="average runs refined from one start: one clone of one recording",
+            )
+    return first
 
 
 def _check_same(first: Run, run: Run) -> None:

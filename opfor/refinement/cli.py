@@ -166,7 +166,12 @@ def add_commands(sub: argparse._SubParsersAction) -> None:
             "each. Runs of different networks, arenas or behavior checks are refused."
         ),
     )
-    p.add_argument("runs", metavar="RUN", nargs="+", help="two or more run dirs to average")
+    p.add_argument(
+        "runs",
+        metavar="RUN",
+        nargs="+",
+        help="two or more run dirs to average (one listed twice counts twice)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="the averaged run dir to write")
     p.set_defaults(func=cmd_average)
 
