@@ -23,7 +23,7 @@ policy did not learn the habit.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
@@ -33,6 +33,9 @@ from opfor.behavior import Behavior
 from opfor.errors import OpforError, did_you_mean
 from opfor.refinement.online import DecisionChecker, decision_time_problem
 from opfor.retention.check import shadow_of
+
+if TYPE_CHECKING:
+    from opfor.policies import PolicyAgent
 
 
 def run_behavior(run, path: str | None = None) -> Behavior:
@@ -182,9 +185,9 @@ class Shield:
 
 
 class ShieldedAgent:
-    """An Agent whose actions pass through a :class:`Shield` of the behavior's ``rules``."""
+    """A policy's agent whose actions pass through a :class:`Shield` of the behavior's ``rules``."""
 
-    def __init__(self, agent, behavior: Behavior, rules: list, n_actions: int = 7):
+    def __init__(self, agent: PolicyAgent, behavior: Behavior, rules: list, n_actions: int = 7):
         self.agent = agent
         self.shield = Shield(behavior, rules, n_actions)
 
@@ -201,10 +204,9 @@ class ShieldedAgent:
     def act(self, obs: np.ndarray, percepts: list[float]) -> int:
         """The agent's action, unless it would break a shielded rule."""
         proposed = self.agent.act(obs, percepts)
-        preference = getattr(self.agent, "last_action_probs", None)
-        taken = self.shield.filter(int(proposed), percepts, preference)
-        if hasattr(self.agent, "previous"):
-            self.agent.previous = taken
+        taken = self.shield.filter(int(proposed), percepts, self.agent.last_action_probs)
+        # The agent's repeated-reload check reads the action the arena took, not the one it proposed.
+        self.agent.previous = taken
         return taken
 
 
