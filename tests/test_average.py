@@ -95,6 +95,15 @@ def _edited_copy(run: Path, to: Path, file: str, edit) -> Path:
     return to
 
 
+def test_an_interrupted_average_is_written_again(runs, tmp_path):
+    out = tmp_path / "avg"
+    average_runs([runs.a, runs.b], out)
+    (out / "run.json").unlink()  # what a Ctrl-C before the last file leaves
+    (out / "policy.json.tmp").write_text("half a file")
+    avg = average_runs([runs.a, runs.b], out)
+    assert avg.metrics["sources"] == [str(runs.a), str(runs.b)]
+
+
 def test_one_recording_named_by_other_paths_is_kept(runs, tmp_path):
     def rename(info):
         info["dataset"]["path"] = "elsewhere/ds"
@@ -115,7 +124,7 @@ def test_one_recording_named_by_other_paths_is_kept(runs, tmp_path):
         ("exists", "already a run directory"),
         ("into-a-source", "already a run directory"),
         ("a-file", "exists and is not a directory"),
-        ("not-empty", "exists and is not empty"),
+        ("not-empty", "exists and holds other files"),
     ],
 )
 def test_mismatches_are_refused(runs, tmp_path, capsys, case, message):

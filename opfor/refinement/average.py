@@ -84,14 +84,28 @@ def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
     )
 
 
+# What save_run writes before run.json, its last file: an interrupted average leaves only these.
+_PARTIAL = {"policy.safetensors", "policy.json", "policy.zip", "metrics.json"}
+
+
 def _check_out(out: Path) -> None:
-    """Refuse an ``--out`` that is a file, a run, or a directory holding anything else."""
+    """Refuse an ``--out`` that is a file, a run, or a directory holding anything but an
+    interrupted average (which is written again)."""
     if out.exists() and not out.is_dir():
         raise OpforError(f"{out}: exists and is not a directory", hint="choose another --out")
     if (out / "run.json").exists():
         raise OpforError(f"{out}: already a run directory", hint="choose another --out, or remove it first")
-    if out.is_dir() and any(out.iterdir()):
-        raise OpforError(f"{out}: exists and is not empty", hint="choose a new or empty directory for --out")
+    if out.is_dir():
+        other = [
+            p.name
+            for p in out.iterdir()
+            if p.name not in _PARTIAL and not p.name.endswith(".tmp") and p.name != "policy.tmp.zip"
+        ]
+        if other:
+            raise OpforError(
+                f"{out}: exists and holds other files ({', '.join(sorted(other)[:3])})",
+                hint="choose a new or empty directory for --out",
+            )
 
 
 def _common_dataset(runs: list[Run]) -> dict | None:
