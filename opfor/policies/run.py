@@ -258,6 +258,15 @@ def save_run(
     return load_run(out)
 
 
+def foreign_files(out: Path) -> list[str]:
+    """The entries of dir ``out`` that :func:`save_run` did not write (its files, and the temporary
+    ones an interrupted save leaves): what writing a run into ``out`` would mix with."""
+    mine = {"policy.safetensors", "policy.json", "policy.zip", "metrics.json", "run.json", "policy.tmp.zip"}
+    return sorted(
+        p.name for p in out.iterdir() if p.name not in mine and p.name.removesuffix(".tmp") not in mine
+    )
+
+
 def load_run(path: str | Path) -> Run:
     """Load a run dir through its safetensors weights (no pickle); OpforError if it is not one."""
     from safetensors import SafetensorError

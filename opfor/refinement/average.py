@@ -23,7 +23,7 @@ from pathlib import Path
 import torch
 
 from opfor.errors import OpforError
-from opfor.policies.run import Run, arena_differences, load_run, save_run
+from opfor.policies.run import Run, arena_differences, foreign_files, load_run, save_run
 
 
 def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
@@ -84,10 +84,6 @@ def average_runs(sources: Sequence[str | Path], out: str | Path) -> Run:
     )
 
 
-# What save_run writes before run.json, its last file: an interrupted average leaves only these.
-_PARTIAL = {"policy.safetensors", "policy.json", "policy.zip", "metrics.json"}
-
-
 def _check_out(out: Path) -> None:
     """Refuse an ``--out`` that is a file, a run, or a directory holding anything but an
     interrupted average (which is written again)."""
@@ -95,17 +91,12 @@ def _check_out(out: Path) -> None:
         raise OpforError(f"{out}: exists and is not a directory", hint="choose another --out")
     if (out / "run.json").exists():
         raise OpforError(f"{out}: already a run directory", hint="choose another --out, or remove it first")
-    if out.is_dir():
-        other = [
-            p.name
-            for p in out.iterdir()
-            if p.name not in _PARTIAL and not p.name.endswith(".tmp") and p.name != "policy.tmp.zip"
-        ]
-        if other:
-            raise OpforError(
-                f"{out}: exists and holds other files ({', '.join(sorted(other)[:3])})",
-                hint="choose a new or empty directory for --out",
-            )
+    other = foreign_files(out) if out.is_dir() else []
+    if other:
+        raise OpforError(
+            f"{out}: exists and holds other files ({', '.join(other[:3])})",
+            hint="choose a new or empty directory for --out",
+        )
 
 
 def _common_dataset(runs: list[Run]) -> dict | None:
