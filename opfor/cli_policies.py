@@ -128,6 +128,8 @@ def _add_dagger_options(parser: argparse.ArgumentParser) -> None:
         choices = {"actions": ACTION_MODES, "keep": KEEP, "labels": LABELS}.get(f.name)
         if choices:
             group.add_argument(flag, dest=f"dagger_{f.name}", default=f.default, choices=choices, help=doc)
+        elif hints[f.name] is bool:
+            group.add_argument(flag, dest=f"dagger_{f.name}", action="store_true", help=f.metadata["doc"])
         else:
             group.add_argument(
                 flag, dest=f"dagger_{f.name}", type=hints[f.name], default=f.default, metavar="N", help=doc

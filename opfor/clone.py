@@ -287,17 +287,33 @@ def epoch_batches(
         )
 
 
+def void_reload_rows(dataset: Dataset) -> np.ndarray:
+    """Per global row: the step before it in its episode executed a reload, so a reload is void there."""
+    reload = dataset.action_names.index("reload")
+    parts = []
+    for shard, entry in zip(dataset.shards, dataset.meta["shards"], strict=True):
+        # A round's steps executed the policy's (or by beta the behavior's) action, not the label.
+        taken = np.load(shard.path / "taken.npy") if entry.get("dagger_round") else np.asarray(shard.actions)
+        step = np.asarray(shard.step)
+        parts.append(np.r_[False, (taken[:-1] == reload) & (step[1:] > 0)])
+    return np.concatenate(parts)
+
+
 def batch_loss(
     policy: OpforPolicy,
     batch: Batch,
     value_coef: float,
     rule_mass: tuple[np.ndarray, float] | None = None,
+    void: tuple[np.ndarray, int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """Total loss, cross-entropy, value MSE and correct predictions of one batch (all positions).
 
     ``rule_mass`` (per global row, the actions that break a rule there; a weight) adds, at the
     rows where some action breaks one, weight * -log pi(the actions that break none), summed and
     divided by the batch's labelled steps (a DAgger refit, :func:`opfor.dagger.rule_breaking`).
+    ``void`` (per global row, whether action ``index`` is void there: :func:`void_reload_rows`)
+    scores those rows on the other actions only, as the policy plays them (its choice of a void
+    action is drawn again).
     """
     # The base learns from the actions alone: the returns of a noisy reward are mostly
     # unpredictable, and their regression gradient, flowing into the base, cost accuracy.
@@ -306,6 +322,13 @@ def batch_loss(
     )
     m = batch.mask
     logits, values, actions, returns = logits[m], values[m], batch.actions[m], batch.returns[m]
+    if void is not None:
+        # A label that is itself the void action (a round's label after the policy's reload) stays
+        # scored on every action: the play-time policy cannot take it, but masking it would be -inf.
+        rows, index = void
+        hide = torch.from_numpy(rows[batch.rows])[m] & (actions != index)
+        logits = logits.clone()
+        logits[hide, index] = float("-inf")
     ce = F.cross_entropy(logits, actions)
     vf = F.mse_loss(values, returns)
     correct = (logits.argmax(-1) == actions).sum()
@@ -421,6 +444,7 @@ def clone(
     repeats: np.ndarray | None = None,
     extra_rows: np.ndarray | None = None,
     rule_mass: tuple[np.ndarray, float] | None = None,
+    void: tuple[np.ndarray, int] | None = None,
     threads: int | None = None,
 ) -> Run:
     """Clone ``dataset`` (a path or a loaded Dataset) into a policy; writes and returns run dir ``out``.
@@ -495,6 +519,7 @@ def clone(
                 writer=writer,
                 global_step=epoch * per_epoch,
                 rule_mass=rule_mass,
+                void=void,
             )
             train_seconds = time.perf_counter() - t0
             predicted = predict_actions(net, source, epoch_test_rows, cfg.eval_batch_size)
@@ -608,6 +633,7 @@ def train_epoch(
     writer=None,
     global_step: int = 0,
     rule_mass: tuple[np.ndarray, float] | None = None,
+    void: tuple[np.ndarray, int] | None = None,
 ) -> dict[str, float]:
     """One pass of gradient steps over ``batches``; mean losses and running accuracy of the epoch."""
     policy.set_training_mode(True)
@@ -615,7 +641,7 @@ def train_epoch(
     ce_sum = vf_sum = 0.0
     step = global_step
     for batch in batches:
-        loss, ce, vf, hits = batch_loss(policy, batch, value_coef, rule_mass)
+        loss, ce, vf, hits = batch_loss(policy, batch, value_coef, rule_mass, void)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -48,11 +48,20 @@ import shutil
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from opfor.arena import VOCABULARY, ArenaConfig, KillBoxEnv, episode_seed, void_actions, without_void
+from opfor.arena import (
+    RELOAD_MASK,
+    VOCABULARY,
+    ArenaConfig,
+    KillBoxEnv,
+    episode_seed,
+    repeated_reloads,
+    void_actions,
+    without_void,
+)
 from opfor.behavior import BUILDERS, Behavior
 from opfor.behavior.fsm import StateMachine
 from opfor.data import Dataset, load_dataset
@@ -70,6 +79,9 @@ from opfor.data.store import (
 from opfor.errors import Diagnostics, OpforError, did_you_mean
 from opfor.typedconfig import field
 from opfor.yamlio import load_yaml_text
+
+if TYPE_CHECKING:
+    from opfor.refinement.online import DecisionChecker
 
 ACTION_MODES = ("argmax", "sampled", "both")
 LABELS = ("shadow", "owed", "resync", "cost-to-go")
@@ -160,6 +172,14 @@ class DaggerConfig:
         "without the reload); above --dagger-horizon, a label breaks a rule only where every action does",
         min=0.0,
     )
+    rule_cost_ahead: float = field(
+        0.0,
+        "cost-to-go labels: what each decision of a branch after the tried action costs more when it "
+        "breaks a rule that --dagger-rule-cost charges, so an action pays for the breaks it leads "
+        "into (a turn after which the policy starts forward without the reload); keep it well below "
+        "--dagger-horizon, or waiting, which breaks nothing, becomes the cheapest label (0: none)",
+        min=0.0,
+    )
     cost_rules: str = field(
         "",
         "comma-separated names of the rules --dagger-rule-cost charges for (empty: every per-decision "
@@ -181,6 +201,14 @@ class DaggerConfig:
         "but forward or reload), -log of the probability the policy gives the actions that break none "
         "(0: off)",
         min=0.0,
+    )
+    as_shipped: bool = field(
+        False,
+        "the rounds play the policy as it ships: where its run voids a reload right after a reload "
+        "(Run.void_repeated_reload), such a choice is drawn again from the other actions, in the "
+        "rounds and in the cost-to-go branches, and the refits score the step after an executed "
+        "reload on the other actions only (the distribution the policy plays there); off: the rounds "
+        "play the policy's own second reloads, so the behavior labels them",
     )
     seed: int = field(2000, "round r's episodes are reset with episode_seed(seed + r, k)")
     eval_episodes: int = field(20, "episodes of the closed-loop check after each fit", min=1)
@@ -235,6 +263,8 @@ def collect_round(
     branch: str = "repeats",
     rule_cost: float = 0.0,
     cost_rules: tuple[str, ...] = (),
+    as_shipped: bool = False,
+    rule_cost_ahead: float = 0.0,
 ) -> RoundData:
     """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
@@ -267,6 +297,10 @@ def collect_round(
     breaks a per-decision rule there: one of ``cost_rules``, or any when it is empty), the others
     with the behavior's action;
     ``RoundData.branching`` counts what it did.
+
+    ``as_shipped``: the policy plays as its run ships, a reload right after a reload drawn again
+    where the run voids one (:attr:`~opfor.policies.Run.void_repeated_reload`), in the episodes and
+    in the cost-to-go branches.
     """
     from opfor.policies import PolicyAgent
     from opfor.refinement.online import DecisionChecker
@@ -278,12 +312,11 @@ def collect_round(
     charged = [names.index(name) for name in cost_rules] if cost_rules else list(range(len(names)))
     charged_breaks = []
     owed, resync = labels in ("owed", "resync"), labels == "resync"
-    # The round plays the policy's own second reloads: the behavior's label there is the correction
-    # DAgger is for, where the play-time check (Run.void_repeated_reload) would only hide the mistake.
-    own_choices = dataclasses.replace(policy_run, void_repeated_reload=False)
+    # By default the round plays the policy's own second reloads: the behavior's label there is the
+    # correction DAgger is for, where the play-time check (Run.void_repeated_reload) would hide it.
+    played = policy_run if as_shipped else dataclasses.replace(policy_run, void_repeated_reload=False)
     agents = {
-        mode: PolicyAgent(own_choices, deterministic=mode == "argmax", seed=seed)
-        for mode in ("argmax", "sampled")
+        mode: PolicyAgent(played, deterministic=mode == "argmax", seed=seed) for mode in ("argmax", "sampled")
     }
     modes = ["argmax", "sampled"] if actions == "both" else [actions]
     rng = np.random.default_rng([seed, 0xDA66E5])
@@ -294,7 +327,10 @@ def collect_round(
     n_actions = int(env.action_space.n)
     rows, returns, agree = [], [], 0
     branching = {"branched": 0, "relabelled": 0, "seconds": 0.0}
-    cost_to_go = CostToGo(policy_run, behavior, arena, horizon) if labels == "cost-to-go" else None
+    cost_to_go = None
+    if labels == "cost-to-go":
+        ahead = DecisionChecker([checker.rules[i] for i in charged], behavior) if rule_cost_ahead else None
+        cost_to_go = CostToGo(played, behavior, arena, horizon, ahead, rule_cost_ahead)
     for k in range(episodes):
         obs, _ = env.reset(seed=episode_seed(seed, k))
         branch_points = []
@@ -307,7 +343,7 @@ def collect_round(
             percepts = read(obs)
             before = shadow.memory() if resync or cost_to_go else None
             if cost_to_go:
-                branch_points.append((env.snapshot(), before))
+                branch_points.append((env.snapshot(), before, list(checker.rows)))
             label_action = shadow.act(percepts)
             own = agent.act(obs, percepts)
             agree += own == label_action
@@ -358,7 +394,8 @@ def collect_round(
                 # Above the horizon a rule-breaking action costs more than any other branch can:
                 # it is not played out unless every action breaks a rule.
                 skip = breaking if rule_cost > horizon and not breaking.all() else None
-                costs = cost_to_go.costs(*branch_points[t], episode_obs[t], skip)
+                snapshot, memory, decided = branch_points[t]
+                costs = cost_to_go.costs(snapshot, memory, episode_obs[t], skip, decided)
                 costs += rule_cost * breaking
                 shadow_action = cols["actions"][start + t]
                 best = cheapest(costs, shadow_action, cols["taken"][start + t])
@@ -422,15 +459,29 @@ class CostToGo:
     the policy's: an action that changes nothing the policy sees (a wait, a reload with nothing
     fired) is then tried for the whole horizon, as a refit that learned it would play it.
 
+    Where the run voids a reload right after a reload (:attr:`~opfor.policies.Run.void_repeated_reload`),
+    so do the branches: such a choice, the tried action's repeat included, is drawn again as the
+    policy's most probable other action.
+
     The branches run side by side, one arena and one shadow each, the policy asked once per
     decision for all of them. The policy must read one observation (``mlp``): a window would
     need the branch's history.
     """
 
-    def __init__(self, policy_run, behavior: Behavior, arena: ArenaConfig, horizon: int):
+    def __init__(
+        self,
+        policy_run,
+        behavior: Behavior,
+        arena: ArenaConfig,
+        horizon: int,
+        checker: DecisionChecker | None = None,
+        rule_cost: float = 0.0,
+    ):
         from opfor.retention.check import shadow_of
 
+        self.checker, self.rule_cost = checker, rule_cost
         self.policy = policy_run.policy
+        self.skip_repeated_reload = policy_run.void_repeated_reload
         self.horizon = horizon
         self.envs = [KillBoxEnv(config=arena) for _ in range(int(self.policy.action_space.n))]
         self.shadows = [shadow_of(behavior) for _ in self.envs]
@@ -438,20 +489,31 @@ class CostToGo:
         for env in self.envs:
             env.reset()
 
-    def costs(self, snapshot, memory, obs: np.ndarray, skip: np.ndarray | None = None) -> np.ndarray:
+    def costs(
+        self, snapshot, memory, obs: np.ndarray, skip: np.ndarray | None = None, decided: list | None = None
+    ) -> np.ndarray:
         """Per action, the disagreements of its branch from ``snapshot`` (inf: a void action).
 
         ``snapshot`` is the arena's before the decision (:meth:`~opfor.arena.KillBoxEnv.snapshot`),
-        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there;
-        ``skip``, per action, not to play out (inf as well).
+        ``memory`` the behavior's (``StateMachine.memory``), ``obs`` what the policy sees there,
+        ``decided`` the episode's decisions before it (:class:`DecisionChecker` rows, oldest first:
+        the previous action and what the rules read of the past); ``skip``, per action, not
+        to play out (inf as well). With a checker, ``rule_cost`` more for each decision after the
+        tried action that breaks one of its rules (the tried action's own break is the caller's).
         """
         import torch
 
-        cost = np.where(void_actions(obs) | (False if skip is None else skip), np.inf, 0.0)
+        decided = decided or []
+        tried = np.arange(len(self.envs))
+        void = void_actions(obs) | (False if skip is None else skip)
+        if self.skip_repeated_reload:
+            void |= repeated_reloads(tried, decided[-1][0] if decided else -1)
+        cost = np.where(void, np.inf, 0.0)
         live = [a for a in range(len(cost)) if cost[a] == 0]
         root = obs.tobytes()
         current = {a: obs for a in live}
         chosen = {a: a for a in live}
+        branches = {a: [] for a in live}
         for a in live:
             self.envs[a].restore(snapshot)
             self.shadows[a].recall(memory)
@@ -463,15 +525,29 @@ class CostToGo:
                 with torch.inference_mode():
                     logits, _ = self.policy.logits_and_values(torch.from_numpy(batch)[:, None])
                 probs = without_void(torch.softmax(logits, -1).numpy(), void_actions(batch))
-                chosen = {
-                    a: a if current[a].tobytes() == root else own
-                    for a, own in zip(live, probs.argmax(-1).tolist(), strict=True)
-                }
+                own, other = probs.argmax(-1), without_void(probs, RELOAD_MASK).argmax(-1)
+                for i, a in enumerate(live):
+                    action = a if current[a].tobytes() == root else int(own[i])
+                    if self.skip_repeated_reload and repeated_reloads(action, chosen[a]):
+                        action = int(other[i])
+                    chosen[a] = action
             for a in list(live):
-                cost[a] += chosen[a] != self.shadows[a].act(self.read(current[a]))
-                current[a], _, terminated, truncated, _ = self.envs[a].step(chosen[a])
+                percepts, shadow = self.read(current[a]), self.shadows[a]
+                label = shadow.act(percepts)
+                cost[a] += chosen[a] != label
+                current[a], reward, terminated, truncated, _ = self.envs[a].step(chosen[a])
+                branches[a].append(
+                    (chosen[a], label, shadow.label_index, percepts, self.envs[a].last_events, reward)
+                )
                 if terminated or truncated:
                     live.remove(a)
+        if self.checker is not None and self.checker.rules:
+            self.checker.rows.clear()
+            self.checker.rows.extend(decided)
+            for a, broken in zip(
+                branches, self.checker.continuation_breaks(list(branches.values())), strict=True
+            ):
+                cost[a] += self.rule_cost * np.count_nonzero(broken[1:].any(axis=1))
         return cost
 
 
@@ -588,6 +664,16 @@ def rule_breaking(dataset: Dataset) -> np.ndarray:
         lo, hi = dataset.offsets[k], dataset.offsets[k + 1]
         out[lo:hi] = np.load(file, allow_pickle=False)
     return out
+
+
+def reload_voided(dataset: Dataset, previous_fit) -> tuple[np.ndarray, int] | None:
+    """``clone``'s ``void`` for a refit of ``--dagger-as-shipped``: the rows right after an executed
+    reload, where ``previous_fit`` plays a reload as void (None where its run does not)."""
+    from opfor.clone import void_reload_rows
+
+    if not previous_fit.void_repeated_reload:
+        return None
+    return void_reload_rows(dataset), dataset.action_names.index("reload")
 
 
 def refit_extra_rows(dataset: Dataset, behavior: Behavior, dagger: DaggerConfig) -> np.ndarray:
@@ -771,6 +857,7 @@ def dagger_clone(
                 repeats=round_repeats(ds, dagger.weight, dagger.recording_weight) if fit > 0 else None,
                 extra_rows=refit_extra_rows(ds, behavior, dagger) if fit > 0 else None,
                 rule_mass=(rule_breaking(ds), dagger.rule_loss) if fit > 0 and dagger.rule_loss else None,
+                void=reload_voided(ds, prev) if fit > 0 and dagger.as_shipped else None,
                 threads=threads,
             )
         if len(state["fits"]) <= fit:
@@ -798,6 +885,8 @@ def dagger_clone(
                 dagger.branch,
                 dagger.rule_cost,
                 cost_rules,
+                dagger.as_shipped,
+                dagger.rule_cost_ahead,
             )
             info = add_round(
                 path,
@@ -811,6 +900,7 @@ def dagger_clone(
                     "seed": dagger.seed + r,
                     "actions": dagger.actions,
                     "labels": dagger.labels,
+                    "as_shipped": dagger.as_shipped,
                     "agreement_in_round": data.agreement,
                     **(
                         {
@@ -819,6 +909,7 @@ def dagger_clone(
                                 "horizon": dagger.horizon,
                                 "branch": dagger.branch,
                                 "rule_cost": dagger.rule_cost,
+                                "rule_cost_ahead": dagger.rule_cost_ahead,
                                 "cost_rules": list(cost_rules),
                             }
                         }

@@ -613,7 +613,7 @@ def test_the_cost_to_go_label_turns_where_the_machines_back_off_starts_a_cycle()
     arena = replace(base, agent=replace(base.agent, turn_rate=900.0))
     cycler = _Cycler(arena)
     shadow = load_behavior(FSM, VOCABULARY)
-    labeller = CostToGo(SimpleNamespace(policy=cycler), shadow, arena, horizon=12)
+    labeller = CostToGo(SimpleNamespace(policy=cycler, void_repeated_reload=False), shadow, arena, horizon=12)
     env = KillBoxEnv(config=arena)
     obs, _ = env.reset(
         options={"soldiers": [(50.0, 10.0, "enemy")], "agent_position": (50.0, 95.0), "agent_heading": 90.0}
@@ -683,7 +683,7 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
 
     # Branches where firing is cheapest by one disagreement: fire-only-at-enemies breaks wherever
     # no enemy is ahead, and a rule cost above that one decides.
-    def fire_is_cheapest(self, snapshot, memory, obs, skip=None):
+    def fire_is_cheapest(self, snapshot, memory, obs, skip=None, decided=None):
         costs = np.ones(int(self.policy.action_space.n))
         costs[FIRE] = 0.0
         return costs
@@ -730,3 +730,144 @@ def test_branch_steps_are_the_repeats_then_the_disagreements_or_all():
     np.testing.assert_array_equal(branch_steps(obs, "repeats"), [0, 2])
     np.testing.assert_array_equal(branch_steps(obs, "disagreements", disagree), [0, 2, 3])
     np.testing.assert_array_equal(branch_steps(obs, "all"), np.arange(5))
+
+
+def _reloading(run):
+    """``run`` with its policy's action head biased so that ``reload`` is every decision's argmax."""
+    from opfor.arena.killbox import FORWARD, RELOAD
+
+    policy = load_run(run.path).policy
+    with torch.no_grad():
+        policy.action_net.bias[RELOAD] += 100.0
+        policy.action_net.bias[FORWARD] += 50.0
+    return dataclasses.replace(run, policy=policy)
+
+
+def test_as_shipped_rounds_and_branches_draw_a_repeated_reload_again(sparse):
+    from opfor.arena import KillBoxEnv
+    from opfor.arena.killbox import FORWARD, RELOAD
+    from opfor.dagger import CostToGo, collect_round, recorded_behavior
+    from opfor.retention.check import shadow_of
+
+    behavior = recorded_behavior(load_dataset(sparse.dataset))
+    run = _reloading(load_run(sparse.clone))
+    assert run.void_repeated_reload
+    own, shipped = (
+        collect_round(run, behavior, ARENA, 1, 77, 0.0, 0, actions="argmax", as_shipped=flag)
+        for flag in (False, True)
+    )
+    # Its own choices reload for ever; as it ships, every second reload is drawn again: forward.
+    assert (own.columns["taken"] == RELOAD).all()
+    np.testing.assert_array_equal(shipped.columns["taken"][::2], RELOAD)
+    np.testing.assert_array_equal(shipped.columns["taken"][1::2], FORWARD)
+
+    labeller = CostToGo(run, behavior, ARENA, horizon=6)
+    env, shadow = KillBoxEnv(config=ARENA), shadow_of(behavior)
+    obs, _ = env.reset(seed=5)
+    shadow.reset()
+    taken = []
+    step = labeller.envs[RELOAD].step
+    labeller.envs[RELOAD].step = lambda action: (taken.append(action), step(action))[1]
+    costs = labeller.costs(env.snapshot(), shadow.memory(), obs)
+    assert np.isfinite(costs[RELOAD]) and taken == [RELOAD, FORWARD] * 3
+    # Right after a reload, a second one is void: it is not tried.
+    reloaded = [(RELOAD, RELOAD, 0, env.percept_reader.read(obs), 0, 0.0)]
+    assert labeller.costs(env.snapshot(), shadow.memory(), obs, decided=reloaded)[RELOAD] == np.inf
+    taken.clear()
+    labeller.skip_repeated_reload = False
+    labeller.costs(env.snapshot(), shadow.memory(), obs)
+    assert taken == [RELOAD] * 6  # a reload at a full magazine leaves the observation, tried again
+
+
+def test_as_shipped_refits_score_the_step_after_an_executed_reload_without_it(sparse, tmp_path, monkeypatch):
+    import opfor.clone
+    from opfor.arena.killbox import RELOAD
+    from opfor.clone import void_reload_rows
+    from opfor.dagger import add_round, collect_round, recorded_behavior
+
+    path = _copy(sparse.dataset, tmp_path / "ds")
+    behavior = recorded_behavior(load_dataset(path))
+    run = _reloading(load_run(sparse.clone))
+    data = collect_round(run, behavior, ARENA, 1, 77, 0.0, 100, actions="argmax", as_shipped=True)
+    add_round(path, data, {"round": 1}, 1)
+    ds = load_dataset(path)
+    rows = void_reload_rows(ds)
+    recorded = np.concatenate([np.asarray(s.actions) for s in ds.shards[:-1]])
+    steps = np.concatenate([np.asarray(s.step) for s in ds.shards[:-1]])
+    expected = np.r_[False, (recorded[:-1] == RELOAD) & (steps[1:] > 0)]
+    np.testing.assert_array_equal(rows[: len(recorded)], expected)
+    # In the round the executed action, not the label, decides: every step after the policy's reload.
+    taken = data.columns["taken"]
+    np.testing.assert_array_equal(rows[len(recorded) :], np.r_[False, taken[:-1] == RELOAD])
+
+    seen = {}
+    real = opfor.clone.clone
+
+    def refit(*args, **kwargs):
+        seen[Path(args[1]).name] = kwargs.get("void")
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(opfor.clone, "clone", refit)
+    out = tmp_path / "run"
+    args = ["clone", str(_copy(sparse.dataset, tmp_path / "ds2")), "--policy", "mlp", "--out", str(out)]
+    args += ["--hidden", "64", "--head-hidden", "64", "--epochs", "1", "--dagger", "1"]
+    args += ["--dagger-episodes", "2", "--dagger-epochs", "1", "--dagger-eval-episodes", "1"]
+    args += ["--dagger-as-shipped", "--no-progress"]
+    assert main(args) == 0
+    assert seen["fit-0"] is None
+    voided, index = seen["fit-1"]
+    assert index == RELOAD and voided.any()
+    assert json.loads((out / "metrics.json").read_text())["dagger"]["config"]["as_shipped"] is True
+
+
+def test_charged_branches_pay_for_the_breaks_the_tried_action_leads_into(sparse):
+    from opfor.arena import KillBoxEnv
+    from opfor.arena.killbox import FORWARD, NOOP, RELOAD, TURN_LEFT
+    from opfor.dagger import CostToGo, decision_rules, recorded_behavior
+    from opfor.refinement.online import DecisionChecker
+    from opfor.retention.check import shadow_of
+
+    behavior = recorded_behavior(load_dataset(sparse.dataset))
+    run = load_run(sparse.clone)
+    policy = run.policy
+    with torch.no_grad():
+        policy.action_net.bias[FORWARD] += 100.0  # after the tried action: forward, every decision
+    run = dataclasses.replace(run, policy=policy)
+    rules = [r for r in decision_rules(behavior) if r.name == "reload-on-forward"]
+    env, shadow = KillBoxEnv(config=ARENA), shadow_of(behavior)
+    obs, _ = env.reset(seed=5)
+    shadow.reset()
+    percepts = env.percept_reader.read(obs)
+    turned = [(TURN_LEFT, TURN_LEFT, 0, percepts, 0, 0.0)]  # the decision before was a turn
+    plain = CostToGo(run, behavior, ARENA, 6).costs(env.snapshot(), shadow.memory(), obs, decided=turned)
+    charged = CostToGo(run, behavior, ARENA, 6, DecisionChecker(rules, behavior), 11.0).costs(
+        env.snapshot(), shadow.memory(), obs, decided=turned
+    )
+    extra = charged - plain
+    # Forward next, after anything but a reload, starts moving without the reload: one break, 11.
+    # Forward's own break is the caller's; a wait leaves the observation, so the branch waits on.
+    finite = np.isfinite(plain)
+    free = np.isin(np.arange(len(extra)), [NOOP, FORWARD, RELOAD])
+    np.testing.assert_array_equal(extra[finite], np.where(free, 0, 11)[finite])
+
+
+def test_continuation_breaks_read_the_decisions_before_the_branch():
+    from opfor.arena import VOCABULARY
+    from opfor.arena.killbox import FORWARD, RELOAD, TURN_LEFT
+    from opfor.behavior import load_behavior
+    from opfor.dagger import decision_rules
+    from opfor.refinement.online import DecisionChecker
+
+    behavior = load_behavior(FSM, VOCABULARY)
+    checker = DecisionChecker(decision_rules(behavior), behavior)
+    names = [r.name for r in checker.rules]
+    percepts = [0.0] * len(VOCABULARY.percepts)
+    row = lambda action: (action, action, 0, percepts, 0, 0.0)  # noqa: E731
+    checker.record(*row(TURN_LEFT))
+    moving, reloading, going = checker.continuation_breaks(
+        [[row(FORWARD), row(FORWARD)], [row(RELOAD), row(FORWARD)], [row(TURN_LEFT), row(FORWARD)]]
+    )
+    rule = names.index("reload-on-forward")
+    assert moving[:, rule].tolist() == [True, False]
+    assert reloading[:, rule].tolist() == [False, False]
+    assert going[:, rule].tolist() == [False, True]

@@ -174,6 +174,18 @@ class DecisionChecker:
             out[:, i] = rule.triggers_and_violations(trace)[1][n - 1 :: n]
         return out
 
+    def continuation_breaks(self, branches: list[list[tuple]]) -> list[np.ndarray]:
+        """Per branch (rows as :meth:`record` takes them, each continuing the kept decisions), a
+        ``(len(branch), rules)`` array of whether each of its decisions broke each rule."""
+        if not branches:
+            return []
+        kept = [*self.rows][-(self.memory - 1) :]
+        episodes = [[*kept, *branch] for branch in branches]
+        trace = self._trace([r for episode in episodes for r in episode], [len(e) for e in episodes])
+        broken = np.stack([rule.triggers_and_violations(trace)[1] for rule in self.rules], axis=1)
+        ends = np.cumsum([len(e) for e in episodes])
+        return [broken[end - len(branch) : end] for end, branch in zip(ends, branches, strict=True)]
+
     def allowed_instead(self, n_actions: int) -> np.ndarray:
         """Which actions, taken in place of the latest decision's, would have broken no rule."""
         *before, (_, shadow, label, percepts, _, _) = self.rows
@@ -184,23 +196,27 @@ class DecisionChecker:
             ]
         )
 
-    def _verdicts(self, rows: list) -> tuple[np.ndarray, np.ndarray]:
-        # The kept decisions as one episode: its first row is the episode's first decision only
-        # when the episode is that short, which is also the only time it matters (prev() fills).
+    def _trace(self, rows: list, lengths: list[int]) -> Trace:
+        """``rows`` (as :meth:`record` takes them) as a trace of episodes of ``lengths``."""
         percept_names, action_names, label_names = self.names
-        trace = Trace(
+        return Trace(
             actions=np.array([r[0] for r in rows], np.int64),
             shadow=np.array([r[1] for r in rows], np.int64),
             labels=np.array([r[2] for r in rows], np.int64),
             percepts=np.array([r[3] for r in rows], float),
             events=np.array([r[4] for r in rows], np.int64),
             rewards=np.array([r[5] for r in rows], float),
-            starts=np.array([0, len(rows)], np.int64),
-            episodes=_NO_EPISODE,
+            starts=np.cumsum([0, *lengths]).astype(np.int64),
+            episodes=_NO_EPISODE * len(lengths),
             percept_names=percept_names,
             action_names=action_names,
             label_names=label_names,
         )
+
+    def _verdicts(self, rows: list) -> tuple[np.ndarray, np.ndarray]:
+        # The kept decisions as one episode: its first row is the episode's first decision only
+        # when the episode is that short, which is also the only time it matters (prev() fills).
+        trace = self._trace(rows, [len(rows)])
         triggered = np.zeros(len(self.rules), bool)
         broken = np.zeros(len(self.rules), bool)
         for i, rule in enumerate(self.rules):
