@@ -348,6 +348,7 @@ def collect_round(
             own = agent.act(obs, percepts)
             agree += own == label_action
             executed = label_action if beta > 0 and rng.random() < beta else own
+            agent.previous = executed  # what the play-time check reads, where beta overrode the policy
             label_index = shadow.label_index
             per_rule = checker.breaking(n_actions, label_action, label_index, percepts)
             breaking = per_rule.any(axis=1)

@@ -871,3 +871,29 @@ def test_continuation_breaks_read_the_decisions_before_the_branch():
     assert moving[:, rule].tolist() == [True, False]
     assert reloading[:, rule].tolist() == [False, False]
     assert going[:, rule].tolist() == [False, True]
+
+
+def test_a_void_row_is_scored_on_the_other_actions_only(sparse):
+    """batch_loss's ``void``: at a row right after a reload the cross-entropy leaves the reload out."""
+    import torch.nn.functional as F
+
+    from opfor.arena.killbox import FORWARD, RELOAD
+    from opfor.clone import Batch, batch_loss
+
+    policy = load_run(sparse.clone).policy
+    torch.manual_seed(0)
+    windows = torch.randn(3, 1, policy.observation_space.shape[-1])
+    actions, returns = torch.tensor([[FORWARD], [FORWARD], [RELOAD]]), torch.zeros(3, 1)
+    batch = Batch(windows, actions, returns, torch.ones(3, 1, dtype=torch.bool), np.array([[0], [1], [2]]))
+    voided = np.array([False, True, True])  # rows 1 and 2 follow a reload
+    with torch.no_grad():
+        _, ce, _, _ = batch_loss(policy, batch, 0.5, void=(voided, RELOAD))
+        logits, _ = policy.sequence_outputs(windows, value_through_base=False, last=1)
+    logits = logits[:, 0]
+    others = torch.cat([logits[1, :RELOAD], logits[1, RELOAD + 1 :]])
+    expected = [
+        F.cross_entropy(logits[0], actions[0, 0]),
+        F.cross_entropy(others, torch.tensor(FORWARD)),  # FORWARD < RELOAD keeps its index
+        F.cross_entropy(logits[2], actions[2, 0]),  # a reload label stays scored on every action
+    ]
+    assert float(ce) == pytest.approx(float(sum(expected) / 3), rel=1e-5)
