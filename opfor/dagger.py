@@ -224,6 +224,10 @@ class DaggerConfig:
         """Plain JSON-ready dict."""
         return dataclasses.asdict(self)
 
+    def cost_rule_names(self) -> tuple[str, ...]:
+        """The rule names of ``cost_rules`` (empty: every per-decision rule)."""
+        return tuple(n.strip() for n in self.cost_rules.split(",") if n.strip())
+
 
 def recorded_behavior(dataset: Dataset) -> Behavior:
     """The behavior a dataset was recorded with, rebuilt from the text stored in its metadata."""
@@ -253,21 +257,14 @@ def collect_round(
     policy_run,
     behavior: Behavior,
     arena: ArenaConfig,
-    episodes: int,
+    dagger: DaggerConfig,
     seed: int,
     beta: float,
     first_episode: int,
-    actions: str = "both",
-    labels: str = "shadow",
-    horizon: int = 10,
-    branch: str = "repeats",
-    rule_cost: float = 0.0,
-    cost_rules: tuple[str, ...] = (),
-    as_shipped: bool = False,
-    rule_cost_ahead: float = 0.0,
 ) -> RoundData:
-    """Play ``episodes`` episodes with the policy (the behavior's action with probability ``beta``).
+    """Play ``dagger.episodes`` episodes with the policy (the behavior's action with probability ``beta``).
 
+    The round's settings are ``dagger``'s (:class:`DaggerConfig`), named below without it.
     ``actions``: the policy plays its most probable action (``argmax``), samples it
     (``sampled``), or alternates between the two from episode to episode (``both``).
 
@@ -306,6 +303,9 @@ def collect_round(
     from opfor.refinement.online import DecisionChecker
     from opfor.retention.check import shadow_of
 
+    episodes, actions, labels, horizon = dagger.episodes, dagger.actions, dagger.labels, dagger.horizon
+    branch, rule_cost, cost_rules = dagger.branch, dagger.rule_cost, dagger.cost_rule_names()
+    as_shipped, rule_cost_ahead = dagger.as_shipped, dagger.rule_cost_ahead
     shadow = shadow_of(behavior)
     checker = DecisionChecker(decision_rules(behavior), behavior)
     names = [r.name for r in checker.rules]
@@ -805,7 +805,7 @@ def dagger_clone(
             f"recorded with a {behavior.kind}",
             hint="use --dagger-labels shadow",
         )
-    cost_rules = tuple(n.strip() for n in dagger.cost_rules.split(",") if n.strip())
+    cost_rules = dagger.cost_rule_names()
     known = [r.name for r in decision_rules(behavior)]
     for name in cost_rules:
         if name not in known:
@@ -872,23 +872,7 @@ def dagger_clone(
         if fit < dagger.rounds and len(state["rounds"]) <= fit:
             r = len(read_meta(path).get("dagger", {}).get("rounds", [])) + 1
             beta = dagger.beta ** (fit + 1)
-            data = collect_round(
-                run,
-                behavior,
-                arena,
-                dagger.episodes,
-                dagger.seed + r,
-                beta,
-                ds.num_episodes,
-                dagger.actions,
-                dagger.labels,
-                dagger.horizon,
-                dagger.branch,
-                dagger.rule_cost,
-                cost_rules,
-                dagger.as_shipped,
-                dagger.rule_cost_ahead,
-            )
+            data = collect_round(run, behavior, arena, dagger, dagger.seed + r, beta, ds.num_episodes)
             info = add_round(
                 path,
                 data,

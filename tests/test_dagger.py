@@ -19,6 +19,7 @@ import torch
 from refine_helpers import enemies_arena
 
 from opfor.cli import main
+from opfor.dagger import DaggerConfig
 from opfor.data import dataset_info, load_dataset
 from opfor.policies import load_run
 
@@ -58,7 +59,9 @@ def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(spars
     before = load_dataset(path)
     behavior = recorded_behavior(before)
     run = load_run(sparse.clone)
-    data = collect_round(run, behavior, ARENA, 3, 77, 0.0, before.num_episodes, actions="argmax")
+    data = collect_round(
+        run, behavior, ARENA, DaggerConfig(episodes=3, actions="argmax"), 77, 0.0, before.num_episodes
+    )
 
     # The same policy on the same seeds, driven by the evaluation loop: the very same steps (a round
     # plays the policy's own choices, a second reload included, so the agent does too).
@@ -198,7 +201,13 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
     path = _copy(sparse.dataset, tmp_path / "ds")
     before = load_dataset(path)
     data = collect_round(
-        load_run(sparse.clone), recorded_behavior(before), ARENA, 2, 5, 0.0, before.num_episodes
+        load_run(sparse.clone),
+        recorded_behavior(before),
+        ARENA,
+        DaggerConfig(episodes=2),
+        5,
+        0.0,
+        before.num_episodes,
     )
     add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
     ds = load_dataset(path)
@@ -227,7 +236,9 @@ def _labelled_rounds(sparse, episodes: int, *labels: str):
 
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
     rounds = {
-        kind: collect_round(run, behavior, ARENA, episodes, 77, 0.0, 0, actions="argmax", labels=kind)
+        kind: collect_round(
+            run, behavior, ARENA, DaggerConfig(episodes=episodes, actions="argmax", labels=kind), 77, 0.0, 0
+        )
         for kind in labels
     }
     executed: list[int] = []
@@ -307,7 +318,15 @@ def test_loop_weight_repeats_exactly_the_round_steps_that_revisit_an_observation
     path = _copy(sparse.dataset, tmp_path / "ds")
     before = load_dataset(path)
     behavior = recorded_behavior(before)
-    data = collect_round(load_run(sparse.clone), behavior, ARENA, 4, 5, 0.0, before.num_episodes, "argmax")
+    data = collect_round(
+        load_run(sparse.clone),
+        behavior,
+        ARENA,
+        DaggerConfig(episodes=4, actions="argmax"),
+        5,
+        0.0,
+        before.num_episodes,
+    )
     add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
     ds = load_dataset(path)
     assert len(revisit_rows(before)) == 0  # the recording's steps are never weighted
@@ -465,12 +484,10 @@ def test_the_rule_loss_moves_probability_off_the_actions_that_break_a_rule(spars
         run,
         recorded_behavior(before),
         ARENA,
-        4,
+        DaggerConfig(episodes=4, actions="sampled", labels="owed"),
         5,
         0.0,
         before.num_episodes,
-        actions="sampled",
-        labels="owed",
     )
     add_round(path, data, {"round": 1, "run": "r", "policy": "mlp", "beta": 0.0, "returns": {}}, 50)
     ds = load_dataset(path)
@@ -642,13 +659,27 @@ def test_cost_to_go_labels_of_horizon_1_are_the_behaviors_and_only_repeats_are_b
     from opfor.dagger import branch_steps, collect_round, recorded_behavior
 
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
-    plain = collect_round(run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax")
-    one = collect_round(run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", horizon=1)
+    plain = collect_round(run, behavior, ARENA, DaggerConfig(episodes=2, actions="argmax"), 77, 0.0, 0)
+    one = collect_round(
+        run,
+        behavior,
+        ARENA,
+        DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", horizon=1),
+        77,
+        0.0,
+        0,
+    )
     # One decision a branch: the cost is the immediate disagreement, the machine's action costs 0.
     np.testing.assert_array_equal(one.columns["obs"], plain.columns["obs"])
     np.testing.assert_array_equal(one.columns["actions"], plain.columns["actions"])
     deep = collect_round(
-        run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", horizon=8
+        run,
+        behavior,
+        ARENA,
+        DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", horizon=8),
+        77,
+        0.0,
+        0,
     )
     branched = np.concatenate(
         [
@@ -692,7 +723,13 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
     free, ruled = (
         collect_round(
-            run, behavior, ARENA, 2, 77, 0.0, 0, actions="argmax", labels="cost-to-go", rule_cost=cost
+            run,
+            behavior,
+            ARENA,
+            DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", rule_cost=cost),
+            77,
+            0.0,
+            0,
         )
         for cost in (0.0, 1.5)
     )
@@ -710,14 +747,12 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
         run,
         behavior,
         ARENA,
-        2,
+        DaggerConfig(
+            episodes=2, actions="argmax", labels="cost-to-go", rule_cost=1.5, cost_rules="reload-on-forward"
+        ),
         77,
         0.0,
         0,
-        actions="argmax",
-        labels="cost-to-go",
-        rule_cost=1.5,
-        cost_rules=("reload-on-forward",),
     )
     np.testing.assert_array_equal(other.columns["actions"][branched], FIRE)
 
@@ -753,7 +788,9 @@ def test_as_shipped_rounds_and_branches_draw_a_repeated_reload_again(sparse):
     run = _reloading(load_run(sparse.clone))
     assert run.void_repeated_reload
     own, shipped = (
-        collect_round(run, behavior, ARENA, 1, 77, 0.0, 0, actions="argmax", as_shipped=flag)
+        collect_round(
+            run, behavior, ARENA, DaggerConfig(episodes=1, actions="argmax", as_shipped=flag), 77, 0.0, 0
+        )
         for flag in (False, True)
     )
     # Its own choices reload for ever; as it ships, every second reload is drawn again: forward.
@@ -788,7 +825,9 @@ def test_as_shipped_refits_score_the_step_after_an_executed_reload_without_it(sp
     path = _copy(sparse.dataset, tmp_path / "ds")
     behavior = recorded_behavior(load_dataset(path))
     run = _reloading(load_run(sparse.clone))
-    data = collect_round(run, behavior, ARENA, 1, 77, 0.0, 100, actions="argmax", as_shipped=True)
+    data = collect_round(
+        run, behavior, ARENA, DaggerConfig(episodes=1, actions="argmax", as_shipped=True), 77, 0.0, 100
+    )
     add_round(path, data, {"round": 1}, 1)
     ds = load_dataset(path)
     rows = void_reload_rows(ds)
