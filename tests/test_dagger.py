@@ -48,9 +48,17 @@ def _copy(src: Path, dst: Path) -> Path:
     return dst
 
 
+def _argmax_round(run, behavior, episodes: int = 2, first_episode: int = 0, **settings):
+    """A round of the policy's argmax play from seed 77 (beta 0) with these DaggerConfig settings."""
+    from opfor.dagger import collect_round
+
+    config = DaggerConfig(episodes=episodes, actions="argmax", **settings)
+    return collect_round(run, behavior, ARENA, config, 77, 0.0, first_episode)
+
+
 def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(sparse, tmp_path):
     from opfor.arena import PerceptReader
-    from opfor.dagger import add_round, collect_round, recorded_behavior
+    from opfor.dagger import add_round, recorded_behavior
     from opfor.evaluate import rollout
     from opfor.policies import PolicyAgent
     from opfor.retention.check import shadow_of
@@ -59,9 +67,7 @@ def test_a_round_holds_exactly_the_visited_steps_with_the_behaviors_labels(spars
     before = load_dataset(path)
     behavior = recorded_behavior(before)
     run = load_run(sparse.clone)
-    data = collect_round(
-        run, behavior, ARENA, DaggerConfig(episodes=3, actions="argmax"), 77, 0.0, before.num_episodes
-    )
+    data = _argmax_round(run, behavior, 3, before.num_episodes)
 
     # The same policy on the same seeds, driven by the evaluation loop: the very same steps (a round
     # plays the policy's own choices, a second reload included, so the agent does too).
@@ -230,17 +236,12 @@ def test_a_weighted_round_is_trained_on_weight_times_an_epoch(sparse, tmp_path):
 
 def _labelled_rounds(sparse, episodes: int, *labels: str):
     """The behavior, one argmax round per kind of labels (episodes of seed 77), the actions taken."""
-    from opfor.dagger import collect_round, recorded_behavior
+    from opfor.dagger import recorded_behavior
     from opfor.evaluate import rollout
     from opfor.policies import PolicyAgent
 
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
-    rounds = {
-        kind: collect_round(
-            run, behavior, ARENA, DaggerConfig(episodes=episodes, actions="argmax", labels=kind), 77, 0.0, 0
-        )
-        for kind in labels
-    }
+    rounds = {kind: _argmax_round(run, behavior, episodes, labels=kind) for kind in labels}
     executed: list[int] = []
     agent = PolicyAgent(dataclasses.replace(run, void_repeated_reload=False), deterministic=True)
     rollout(agent, ARENA, episodes, 77, on_step=lambda e, o, a, r: executed.append(a))
@@ -656,31 +657,15 @@ def test_the_cost_to_go_label_turns_where_the_machines_back_off_starts_a_cycle()
 
 
 def test_cost_to_go_labels_of_horizon_1_are_the_behaviors_and_only_repeats_are_branched(sparse):
-    from opfor.dagger import branch_steps, collect_round, recorded_behavior
+    from opfor.dagger import branch_steps, recorded_behavior
 
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
-    plain = collect_round(run, behavior, ARENA, DaggerConfig(episodes=2, actions="argmax"), 77, 0.0, 0)
-    one = collect_round(
-        run,
-        behavior,
-        ARENA,
-        DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", horizon=1),
-        77,
-        0.0,
-        0,
-    )
+    plain = _argmax_round(run, behavior)
+    one = _argmax_round(run, behavior, labels="cost-to-go", horizon=1)
     # One decision a branch: the cost is the immediate disagreement, the machine's action costs 0.
     np.testing.assert_array_equal(one.columns["obs"], plain.columns["obs"])
     np.testing.assert_array_equal(one.columns["actions"], plain.columns["actions"])
-    deep = collect_round(
-        run,
-        behavior,
-        ARENA,
-        DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", horizon=8),
-        77,
-        0.0,
-        0,
-    )
+    deep = _argmax_round(run, behavior, labels="cost-to-go", horizon=8)
     branched = np.concatenate(
         [
             start + branch_steps(deep.columns["obs"][start:stop], "repeats")
@@ -710,7 +695,7 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
 
 def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
     from opfor.arena.killbox import FIRE
-    from opfor.dagger import CostToGo, branch_steps, collect_round, recorded_behavior
+    from opfor.dagger import CostToGo, branch_steps, recorded_behavior
 
     # Branches where firing is cheapest by one disagreement: fire-only-at-enemies breaks wherever
     # no enemy is ahead, and a rule cost above that one decides.
@@ -721,18 +706,7 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
 
     monkeypatch.setattr(CostToGo, "costs", fire_is_cheapest)
     behavior, run = recorded_behavior(load_dataset(sparse.dataset)), load_run(sparse.clone)
-    free, ruled = (
-        collect_round(
-            run,
-            behavior,
-            ARENA,
-            DaggerConfig(episodes=2, actions="argmax", labels="cost-to-go", rule_cost=cost),
-            77,
-            0.0,
-            0,
-        )
-        for cost in (0.0, 1.5)
-    )
+    free, ruled = (_argmax_round(run, behavior, labels="cost-to-go", rule_cost=cost) for cost in (0.0, 1.5))
     cols = ruled.columns
     branched = np.concatenate(
         [start + branch_steps(cols["obs"][start:stop], "repeats") for _, start, stop, *_ in ruled.episodes]
@@ -743,17 +717,7 @@ def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, 
     assert (cols["actions"][branched] == np.where(breaks[:, FIRE], cols["actions"][branched], FIRE)).all()
     assert not breaks[np.arange(len(branched)), cols["actions"][branched]].any()
     # Charged for another rule only, the labels fire again wherever firing is cheapest.
-    other = collect_round(
-        run,
-        behavior,
-        ARENA,
-        DaggerConfig(
-            episodes=2, actions="argmax", labels="cost-to-go", rule_cost=1.5, cost_rules="reload-on-forward"
-        ),
-        77,
-        0.0,
-        0,
-    )
+    other = _argmax_round(run, behavior, labels="cost-to-go", rule_cost=1.5, cost_rules="reload-on-forward")
     np.testing.assert_array_equal(other.columns["actions"][branched], FIRE)
 
 
@@ -781,18 +745,13 @@ def _reloading(run):
 def test_as_shipped_rounds_and_branches_draw_a_repeated_reload_again(sparse):
     from opfor.arena import KillBoxEnv
     from opfor.arena.killbox import FORWARD, RELOAD
-    from opfor.dagger import CostToGo, collect_round, recorded_behavior
+    from opfor.dagger import CostToGo, recorded_behavior
     from opfor.retention.check import shadow_of
 
     behavior = recorded_behavior(load_dataset(sparse.dataset))
     run = _reloading(load_run(sparse.clone))
     assert run.void_repeated_reload
-    own, shipped = (
-        collect_round(
-            run, behavior, ARENA, DaggerConfig(episodes=1, actions="argmax", as_shipped=flag), 77, 0.0, 0
-        )
-        for flag in (False, True)
-    )
+    own, shipped = (_argmax_round(run, behavior, 1, as_shipped=flag) for flag in (False, True))
     # Its own choices reload for ever; as it ships, every second reload is drawn again: forward.
     assert (own.columns["taken"] == RELOAD).all()
     np.testing.assert_array_equal(shipped.columns["taken"][::2], RELOAD)
@@ -820,14 +779,12 @@ def test_as_shipped_refits_score_the_step_after_an_executed_reload_without_it(sp
     import opfor.clone
     from opfor.arena.killbox import RELOAD
     from opfor.clone import void_reload_rows
-    from opfor.dagger import add_round, collect_round, recorded_behavior
+    from opfor.dagger import add_round, recorded_behavior
 
     path = _copy(sparse.dataset, tmp_path / "ds")
     behavior = recorded_behavior(load_dataset(path))
     run = _reloading(load_run(sparse.clone))
-    data = collect_round(
-        run, behavior, ARENA, DaggerConfig(episodes=1, actions="argmax", as_shipped=True), 77, 0.0, 100
-    )
+    data = _argmax_round(run, behavior, 1, 100, as_shipped=True)
     add_round(path, data, {"round": 1}, 1)
     ds = load_dataset(path)
     rows = void_reload_rows(ds)
