@@ -287,18 +287,6 @@ def epoch_batches(
         )
 
 
-def void_reload_rows(dataset: Dataset) -> np.ndarray:
-    """Per global row: the step before it in its episode executed a reload, so a reload is void there."""
-    reload = dataset.action_names.index("reload")
-    parts = []
-    for shard, entry in zip(dataset.shards, dataset.meta["shards"], strict=True):
-        # A round's steps executed the policy's (or by beta the behavior's) action, not the label.
-        taken = np.load(shard.path / "taken.npy") if entry.get("dagger_round") else np.asarray(shard.actions)
-        step = np.asarray(shard.step)
-        parts.append(np.r_[False, (taken[:-1] == reload) & (step[1:] > 0)])
-    return np.concatenate(parts)
-
-
 def batch_loss(
     policy: OpforPolicy,
     batch: Batch,
@@ -311,7 +299,7 @@ def batch_loss(
     ``rule_mass`` (per global row, the actions that break a rule there; a weight) adds, at the
     rows where some action breaks one, weight * -log pi(the actions that break none), summed and
     divided by the batch's labelled steps (a DAgger refit, :func:`opfor.dagger.rule_breaking`).
-    ``void`` (per global row, whether action ``index`` is void there: :func:`void_reload_rows`)
+    ``void`` (per global row, whether action ``index`` is void there: :func:`opfor.dagger.reload_voided`)
     scores those rows on the other actions only, as the policy plays them (its choice of a void
     action is drawn again).
     """

@@ -668,13 +668,19 @@ def rule_breaking(dataset: Dataset) -> np.ndarray:
 
 
 def reload_voided(dataset: Dataset, previous_fit) -> tuple[np.ndarray, int] | None:
-    """``clone``'s ``void`` for a refit of ``--dagger-as-shipped``: the rows right after an executed
-    reload, where ``previous_fit`` plays a reload as void (None where its run does not)."""
-    from opfor.clone import void_reload_rows
-
+    """``clone``'s ``void`` for a refit of ``--dagger-as-shipped``: per global row, whether the step
+    before it in its episode executed a reload, where ``previous_fit`` plays a reload there as void
+    (None where its run does not)."""
     if not previous_fit.void_repeated_reload:
         return None
-    return void_reload_rows(dataset), dataset.action_names.index("reload")
+    reload = dataset.action_names.index("reload")
+    parts = []
+    for shard, entry in zip(dataset.shards, dataset.meta["shards"], strict=True):
+        # A round's steps executed the policy's (or by beta the behavior's) action, not the label.
+        taken = np.load(shard.path / "taken.npy") if entry.get("dagger_round") else np.asarray(shard.actions)
+        step = np.asarray(shard.step)
+        parts.append(np.r_[False, (taken[:-1] == reload) & (step[1:] > 0)])
+    return np.concatenate(parts), reload
 
 
 def refit_extra_rows(dataset: Dataset, behavior: Behavior, dagger: DaggerConfig) -> np.ndarray:
@@ -818,6 +824,15 @@ def dagger_clone(
             "--dagger-focus weights the steps owed labels ask for; shadow labels owe nothing",
             hint="add --dagger-labels owed (or resync)",
         )
+    for flag, value in (
+        ("--dagger-rule-cost", dagger.rule_cost),
+        ("--dagger-rule-cost-ahead", dagger.rule_cost_ahead),
+    ):
+        if value and dagger.labels != "cost-to-go":
+            raise OpforError(
+                f"{flag} prices the branches of cost-to-go labels; --dagger-labels {dagger.labels} has none",
+                hint="add --dagger-labels cost-to-go",
+            )
     arena = arena or ds.arena
     policy_cfg = (PolicyConfig(kind=policy) if isinstance(policy, str) else policy).resolved()
     if dagger.labels == "cost-to-go" and policy_cfg.frames != 1:

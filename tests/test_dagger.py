@@ -691,6 +691,8 @@ def test_cost_to_go_needs_a_policy_of_one_observation(sparse, tmp_path, capsys):
     )
     err = capsys.readouterr().err
     assert "has no per-decision rule 'fire-only'" in err and "fire-only-at-enemies" in err
+    assert main([*args, "--policy", "mlp", "--dagger-rule-cost-ahead", "2"]) == 1
+    assert "--dagger-rule-cost-ahead prices the branches of cost-to-go labels" in capsys.readouterr().err
 
 
 def test_a_rule_cost_keeps_the_labels_off_the_actions_that_break_a_rule(sparse, monkeypatch):
@@ -778,8 +780,7 @@ def test_as_shipped_rounds_and_branches_draw_a_repeated_reload_again(sparse):
 def test_as_shipped_refits_score_the_step_after_an_executed_reload_without_it(sparse, tmp_path, monkeypatch):
     import opfor.clone
     from opfor.arena.killbox import RELOAD
-    from opfor.clone import void_reload_rows
-    from opfor.dagger import add_round, recorded_behavior
+    from opfor.dagger import add_round, recorded_behavior, reload_voided
 
     path = _copy(sparse.dataset, tmp_path / "ds")
     behavior = recorded_behavior(load_dataset(path))
@@ -787,7 +788,7 @@ def test_as_shipped_refits_score_the_step_after_an_executed_reload_without_it(sp
     data = _argmax_round(run, behavior, 1, 100, as_shipped=True)
     add_round(path, data, {"round": 1}, 1)
     ds = load_dataset(path)
-    rows = void_reload_rows(ds)
+    rows, _ = reload_voided(ds, run)
     recorded = np.concatenate([np.asarray(s.actions) for s in ds.shards[:-1]])
     steps = np.concatenate([np.asarray(s.step) for s in ds.shards[:-1]])
     expected = np.r_[False, (recorded[:-1] == RELOAD) & (steps[1:] > 0)]
