@@ -374,3 +374,31 @@ def test_interrupted_trial_is_lost_alone_and_its_point_tried_again(tmp_path, are
     trials = load_study(out).trials
     assert [t.state.name for t in trials] == ["FAIL", "COMPLETE"]
     assert trials[1].params == first.params and trials[1].user_attrs["retry_of"] == 0
+
+
+def test_a_worker_that_lost_the_race_to_create_the_tables_opens_the_storage_again(tmp_path, monkeypatch):
+    """PostgreSQL reports a concurrent CREATE TABLE as duplicate_table (42P07); the loser retries."""
+    import importlib
+
+    import optuna.storages
+
+    sweep = importlib.import_module("opfor.experiments.sweep")  # the package's `sweep` is the function
+
+    class DuplicateTable(Exception):
+        sqlstate = "42P07"
+
+    class ProgrammingError(Exception):
+        orig = DuplicateTable()
+
+    real, calls = optuna.storages.RDBStorage, []
+
+    def racing(url, **kwargs):
+        calls.append(url)
+        if len(calls) == 1:
+            raise ProgrammingError('relation "studies" already exists')
+        return real(url, **kwargs)
+
+    monkeypatch.setattr(optuna.storages, "RDBStorage", racing)
+    monkeypatch.setattr(sweep.time, "sleep", lambda s: None)
+    assert sweep.open_storage(f"sqlite:///{tmp_path / 'study.db'}") is not None
+    assert len(calls) == 2

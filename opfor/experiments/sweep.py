@@ -90,8 +90,10 @@ def open_storage(url: str):
             ) from None
         except Exception as exc:  # SQLAlchemy's errors
             # Workers starting at once on an empty database race to create Optuna's tables: the
-            # loser sees a duplicate, and finds the tables made when it tries again.
-            if type(exc).__name__ == "IntegrityError" and attempt < 4:
+            # loser sees a duplicate (a unique violation, or PostgreSQL's duplicate_table, 42P07),
+            # and finds the tables made when it tries again.
+            duplicate = getattr(getattr(exc, "orig", None), "sqlstate", None) == "42P07"
+            if (type(exc).__name__ == "IntegrityError" or duplicate) and attempt < 4:
                 time.sleep(0.5 + attempt)
                 continue
             raise OpforError(
